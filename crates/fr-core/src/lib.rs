@@ -1,0 +1,46 @@
+//! # fr-core
+//!
+//! Fits a clean, animated source face model onto a scanned target face.
+//! The method, stage by stage (one module each):
+//!
+//! | module | stage |
+//! | --- | --- |
+//! | [`mesh`] | the triangle mesh with its own UV indices |
+//! | [`io`] | OBJ/MTL, glTF/GLB, PLY, landmark JSON, atomic writes (the only module doing file I/O) |
+//! | [`spatial`] | k-d tree over points (kiddo) |
+//! | [`bvh`] | BVH over triangles: closest points and ray casts |
+//! | [`rigid`] | SVD rigid / similarity fit (Kabsch, Umeyama) |
+//! | [`icp`] | point-to-point ICP with PCL's stopping criteria |
+//! | [`align`] | initial alignment, from landmarks or fully automatic |
+//! | [`landmarks`] | landmark sets and the regional-ICP landmark search |
+//! | [`tps`] | thin-plate spline φ(r) = r: fit by dense LU, warp, Jacobian |
+//! | [`refine`] | dense non-rigid refinement after the landmark TPS |
+//! | [`metrics`] | fitting error statistics |
+//! | [`pipeline`] | the stages composed, with documented parameters |
+//!
+//! Conventions: lengths in parameter structs are relative to the target's bounding-box diagonal
+//! unless their name ends in `_abs`; angles are in radians; transforms are named
+//! `target_from_source`.
+
+pub mod align;
+pub mod bvh;
+pub mod error;
+pub mod icp;
+pub mod io;
+pub mod landmarks;
+pub mod mesh;
+pub mod metrics;
+pub mod pipeline;
+pub mod refine;
+pub mod rigid;
+pub mod spatial;
+pub mod tps;
+
+pub use error::{Error, Result};
+pub use mesh::{Aabb, Mesh, TextureRef, UvChannel};
+
+/// Reports progress of long work: `(stage, done, total)`. Stages call it from one thread at a time.
+pub type Progress<'a> = &'a (dyn Fn(&str, u64, u64) + Sync);
+
+/// fr-core's version, written into reports.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

@@ -1,0 +1,276 @@
+//! Triangle meshes.
+//!
+//! Positions and triangles are the geometry. Texture coordinates live in their own channel with
+//! their *own* triangle indices (as OBJ `vt` does), so a UV seam never splits a position vertex:
+//! `uv.triangles[f]` gives the UV corners of `triangles[f]`. UVs use the OBJ convention (v up);
+//! the glTF reader and writer flip v.
+
+use glam::{DVec2, DVec3};
+use std::path::PathBuf;
+
+use crate::{Error, Result};
+
+/// Axis-aligned bounding box.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Aabb {
+    /// Smallest corner.
+    pub min: DVec3,
+    /// Largest corner.
+    pub max: DVec3,
+}
+
+impl Aabb {
+    /// The empty box (min = +inf, max = −inf); growing it by any point gives that point.
+    pub const EMPTY: Aabb = Aabb { min: DVec3::INFINITY, max: DVec3::NEG_INFINITY };
+
+    /// Box around `points` ([`Aabb::EMPTY`] when there are none).
+    pub fn from_points<'a>(points: impl IntoIterator<Item = &'a DVec3>) -> Aabb {
+        points.into_iter().fold(Aabb::EMPTY, |b, &p| b.grow(p))
+    }
+
+    /// The box grown to contain `p`.
+    pub fn grow(self, p: DVec3) -> Aabb {
+        Aabb { min: self.min.min(p), max: self.max.max(p) }
+    }
+
+    /// The box grown to contain `other`.
+    pub fn union(self, other: Aabb) -> Aabb {
+        Aabb { min: self.min.min(other.min), max: self.max.max(other.max) }
+    }
+
+    /// Edge lengths.
+    pub fn size(&self) -> DVec3 {
+        (self.max - self.min).max(DVec3::ZERO)
+    }
+
+    /// Length of the diagonal: the unit of every relative length in fr.
+    pub fn diagonal(&self) -> f64 {
+        self.size().length()
+    }
+
+    /// Centre point.
+    pub fn center(&self) -> DVec3 {
+        0.5 * (self.min + self.max)
+    }
+}
+
+/// Where a mesh's base-colour texture comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TextureRef {
+    /// An image file (OBJ `map_Kd`, a glTF `uri`), resolved to a path.
+    File(PathBuf),
+    /// Encoded image bytes embedded in the file (a GLB buffer view).
+    Embedded {
+        /// MIME type, e.g. `image/png`.
+        mime: String,
+        /// The encoded image.
+        bytes: Vec<u8>,
+    },
+}
+
+/// Texture coordinates with their own triangle indices.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct UvChannel {
+    /// Texture coordinates (OBJ convention: v up).
+    pub coords: Vec<DVec2>,
+    /// UV corner indices, one entry per mesh triangle.
+    pub triangles: Vec<[u32; 3]>,
+}
+
+/// A triangle mesh.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Mesh {
+    /// Vertex positions.
+    pub positions: Vec<DVec3>,
+    /// Triangles as indices into `positions`, counter-clockwise seen from outside.
+    pub triangles: Vec<[u32; 3]>,
+    /// Optional texture coordinates with their own indices.
+    pub uv: Option<UvChannel>,
+    /// Optional base-colour texture.
+    pub texture: Option<TextureRef>,
+}
+
+impl Mesh {
+    /// A mesh from positions and triangles, no UVs.
+    pub fn new(positions: Vec<DVec3>, triangles: Vec<[u32; 3]>) -> Mesh {
+        Mesh { positions, triangles, uv: None, texture: None }
+    }
+
+    /// Bounding box of the positions.
+    pub fn bounds(&self) -> Aabb {
+        Aabb::from_points(&self.positions)
+    }
+
+    /// The three corners of triangle `f`.
+    #[inline]
+    pub fn corners(&self, f: usize) -> [DVec3; 3] {
+        let [a, b, c] = self.triangles[f];
+        [self.positions[a as usize], self.positions[b as usize], self.positions[c as usize]]
+    }
+
+    /// Area-weighted vertex normals (unit length; zero for vertices of degenerate triangles only).
+    pub fn vertex_normals(&self) -> Vec<DVec3> {
+        let mut n = vec![DVec3::ZERO; self.positions.len()];
+        for (f, t) in self.triangles.iter().enumerate() {
+            let [a, b, c] = self.corners(f);
+            let fnrm = (b - a).cross(c - a); // length = 2 × area
+            for &i in t {
+                n[i as usize] += fnrm;
+            }
+        }
+        n.iter().map(|v| v.normalize_or_zero()).collect()
+    }
+
+    /// Unit face normals (zero for degenerate triangles).
+    pub fn face_normals(&self) -> Vec<DVec3> {
+        (0..self.triangles.len())
+            .map(|f| {
+                let [a, b, c] = self.corners(f);
+                (b - a).cross(c - a).normalize_or_zero()
+            })
+            .collect()
+    }
+
+    /// Vertices on the mesh border: endpoints of edges used by exactly one triangle
+    /// (edges used by three or more triangles, non-manifold, count as border too).
+    pub fn border_vertices(&self) -> Vec<bool> {
+        let mut edges: Vec<(u32, u32)> = Vec::with_capacity(self.triangles.len() * 3);
+        for t in &self.triangles {
+            for k in 0..3 {
+                let (a, b) = (t[k], t[(k + 1) % 3]);
+                edges.push((a.min(b), a.max(b)));
+            }
+        }
+        edges.sort_unstable();
+        let mut border = vec![false; self.positions.len()];
+        let mut i = 0;
+        while i < edges.len() {
+            let mut j = i + 1;
+            while j < edges.len() && edges[j] == edges[i] {
+                j += 1;
+            }
+            if j - i != 2 {
+                border[edges[i].0 as usize] = true;
+                border[edges[i].1 as usize] = true;
+            }
+            i = j;
+        }
+        border
+    }
+
+    /// Vertex adjacency (sorted, deduplicated neighbour lists).
+    pub fn vertex_neighbors(&self) -> Vec<Vec<u32>> {
+        let mut nb = vec![Vec::new(); self.positions.len()];
+        for t in &self.triangles {
+            for k in 0..3 {
+                let (a, b) = (t[k], t[(k + 1) % 3]);
+                nb[a as usize].push(b);
+                nb[b as usize].push(a);
+            }
+        }
+        for l in &mut nb {
+            l.sort_unstable();
+            l.dedup();
+        }
+        nb
+    }
+
+    /// Total surface area.
+    pub fn area(&self) -> f64 {
+        (0..self.triangles.len())
+            .map(|f| {
+                let [a, b, c] = self.corners(f);
+                0.5 * (b - a).cross(c - a).length()
+            })
+            .sum()
+    }
+
+    /// The same mesh with positions replaced (same topology, UVs and texture).
+    pub fn with_positions(&self, positions: Vec<DVec3>) -> Mesh {
+        assert_eq!(positions.len(), self.positions.len(), "with_positions: vertex count must not change");
+        Mesh { positions, ..self.clone() }
+    }
+
+    /// Checks that the mesh can be used: at least one triangle, finite coordinates, indices in
+    /// range, a UV channel consistent with the triangles. `what` names the mesh in the error.
+    pub fn validate(&self, what: &str) -> Result<()> {
+        if self.positions.is_empty() {
+            return Err(Error::mesh(what, "no vertices"));
+        }
+        if self.triangles.is_empty() {
+            return Err(Error::mesh(what, "no triangles"));
+        }
+        if let Some(i) = self.positions.iter().position(|p| !p.is_finite()) {
+            return Err(Error::mesh(what, format!("vertex {i} has a non-finite coordinate {:?}", self.positions[i].to_array())));
+        }
+        let n = self.positions.len() as u64;
+        for (f, t) in self.triangles.iter().enumerate() {
+            if let Some(&i) = t.iter().find(|&&i| i as u64 >= n) {
+                return Err(Error::mesh(what, format!("triangle {f} uses vertex {i}, but there are only {n} vertices")));
+            }
+        }
+        if let Some(uv) = &self.uv {
+            if uv.triangles.len() != self.triangles.len() {
+                return Err(Error::mesh(
+                    what,
+                    format!("{} UV triangles for {} triangles", uv.triangles.len(), self.triangles.len()),
+                ));
+            }
+            let m = uv.coords.len() as u64;
+            for (f, t) in uv.triangles.iter().enumerate() {
+                if let Some(&i) = t.iter().find(|&&i| i as u64 >= m) {
+                    return Err(Error::mesh(what, format!("triangle {f} uses texture coordinate {i}, but there are only {m}")));
+                }
+            }
+            if let Some(i) = uv.coords.iter().position(|p| !p.is_finite()) {
+                return Err(Error::mesh(what, format!("texture coordinate {i} is not finite")));
+            }
+        }
+        let b = self.bounds();
+        if !(b.diagonal() > 0.0) {
+            return Err(Error::mesh(what, "all vertices coincide (zero-size bounding box)"));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tetra() -> Mesh {
+        Mesh::new(
+            vec![DVec3::ZERO, DVec3::X, DVec3::Y, DVec3::Z],
+            vec![[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]],
+        )
+    }
+
+    #[test]
+    fn closed_tetra_has_no_border_and_outward_normals() {
+        let m = tetra();
+        assert!(m.border_vertices().iter().all(|&b| !b));
+        let n = m.vertex_normals();
+        // Vertex 0 at the origin: its normal points away from the centroid (into −x −y −z).
+        assert!(n[0].dot(DVec3::ONE) < 0.0);
+        assert!((m.area() - (1.5 + 0.5 * 3f64.sqrt())).abs() < 1e-12);
+    }
+
+    #[test]
+    fn open_triangle_is_all_border() {
+        let m = Mesh::new(vec![DVec3::ZERO, DVec3::X, DVec3::Y], vec![[0, 1, 2]]);
+        assert_eq!(m.border_vertices(), vec![true, true, true]);
+        assert_eq!(m.vertex_neighbors()[0], vec![1, 2]);
+    }
+
+    #[test]
+    fn validate_names_the_problem() {
+        let mut m = tetra();
+        m.positions[2].y = f64::NAN;
+        let e = m.validate("scan.obj").unwrap_err().to_string();
+        assert!(e.contains("scan.obj") && e.contains("vertex 2"), "{e}");
+        let mut m = tetra();
+        m.triangles[1][2] = 9;
+        assert!(m.validate("x").unwrap_err().to_string().contains("vertex 9"));
+        assert!(Mesh::default().validate("empty.obj").unwrap_err().to_string().contains("no vertices"));
+    }
+}
