@@ -33,3 +33,175 @@ impl TargetLandmark {
         DVec3::from_array(self.position)
     }
 }
+
+use rayon::prelude::*;
+
+use crate::bvh::Bvh;
+use crate::icp::{self, Cloud, IcpParams, IcpResult, IcpTarget};
+use crate::rigid::Similarity;
+use crate::spatial::PointTree;
+use crate::{Error, Mesh, Result};
+
+/// Checks a source landmark set against its mesh: non-empty, ids in range, no duplicate names
+/// or vertices. `what` names the file in errors.
+pub fn validate_source(landmarks: &[SourceLandmark], mesh: &Mesh, what: &str) -> Result<()> {
+    if landmarks.is_empty() {
+        return Err(Error::landmarks(what, "no landmarks"));
+    }
+    let n = mesh.positions.len();
+    let mut names = std::collections::HashSet::new();
+    let mut verts = std::collections::HashMap::new();
+    for (i, l) in landmarks.iter().enumerate() {
+        if l.vertex as usize >= n {
+            return Err(Error::landmarks(what, format!("landmark {:?} uses vertex {}, but the source mesh has {n} vertices", l.name, l.vertex)));
+        }
+        if !names.insert(l.name.as_str()) {
+            return Err(Error::landmarks(what, format!("landmark name {:?} appears twice", l.name)));
+        }
+        if let Some(j) = verts.insert(l.vertex, i) {
+            return Err(Error::landmarks(
+                what,
+                format!("landmarks {:?} and {:?} are the same vertex {}", landmarks[j].name, l.name, l.vertex),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Parameters of the regional-ICP landmark search (the method's step 1).
+#[derive(Debug, Clone, Serialize)]
+pub struct LandmarkSearchParams {
+    /// Region radii, largest first, relative to the *aligned source's* bounding-box diagonal
+    /// (the region is a piece of the source face, so it scales with the face, not with the
+    /// scan's extent). Default [0.25, 0.17, 0.11, 0.07].
+    pub radii: Vec<f64>,
+    /// ICP of each region (rigid; lengths relative to the target diagonal).
+    /// Default: 30 iterations, 10 % trimming, normals within 60°.
+    pub icp: IcpParams,
+    /// Regions with fewer source vertices than this stop shrinking. Default 30.
+    pub min_region_vertices: usize,
+    /// Larger regions are subsampled evenly (every k-th vertex in index order) to at most this
+    /// many points for the ICP. Default 400.
+    pub max_region_points: usize,
+}
+
+impl Default for LandmarkSearchParams {
+    fn default() -> Self {
+        LandmarkSearchParams {
+            radii: vec![0.25, 0.17, 0.11, 0.07],
+            icp: IcpParams {
+                max_iterations: 30,
+                trim_fraction: 0.1,
+                max_normal_angle: Some(60f64.to_radians()),
+                ..Default::default()
+            },
+            min_region_vertices: 30,
+            max_region_points: 400,
+        }
+    }
+}
+
+/// One landmark's match and how it was found.
+#[derive(Debug, Clone, Serialize)]
+pub struct LandmarkMatch {
+    /// Landmark name.
+    pub name: String,
+    /// Source vertex.
+    pub vertex: u32,
+    /// The match on the target surface.
+    pub target: TargetLandmark,
+    /// Distance from the regionally aligned landmark to the target surface (target units).
+    pub residual_abs: f64,
+    /// RMSE of the last (smallest) regional ICP, target units.
+    pub region_rmse_abs: f64,
+    /// How far the match moved from the globally aligned landmark (target units).
+    pub moved_abs: f64,
+    /// Confidence in [0, 1]: the last ICP's fitness × 1 / (1 + (rmse / (1 % of the face))²).
+    pub confidence: f64,
+    /// Per region: radius used (abs), vertices in the region, the ICP's result.
+    pub regions: Vec<RegionStep>,
+    /// True when the position was given by the user rather than searched.
+    pub given: bool,
+}
+
+/// One shrinking step of the regional ICP.
+#[derive(Debug, Clone, Serialize)]
+pub struct RegionStep {
+    /// Region radius (target units).
+    pub radius_abs: f64,
+    /// Source vertices in the region.
+    pub vertices: usize,
+    /// The region's ICP.
+    pub icp: IcpResult,
+}
+
+/// The method's landmark correspondence: for each source landmark, rigid-ICP a region of source
+/// vertices around it against the target, shrinking the region step by step; the match is the
+/// closest point on the target *surface* to the regionally aligned landmark.
+///
+/// `aligned` are the source positions under the initial alignment (target frame); `tree`
+/// indexes the target vertices with `target_normals`; `bvh` is over the target triangles.
+#[allow(clippy::too_many_arguments)]
+pub fn search(
+    source: &Mesh,
+    aligned: &[DVec3],
+    landmarks: &[SourceLandmark],
+    tree: &PointTree,
+    target_normals: &[DVec3],
+    bvh: &Bvh,
+    params: &LandmarkSearchParams,
+) -> Result<Vec<LandmarkMatch>> {
+    let aligned_mesh = source.with_positions(aligned.to_vec());
+    let normals = aligned_mesh.vertex_normals();
+    let face = aligned_mesh.bounds().diagonal();
+    let src_tree = PointTree::new(aligned);
+    let target = IcpTarget { tree, normals: Some(target_normals) };
+    landmarks
+        .par_iter()
+        .map(|l| {
+            let p = aligned[l.vertex as usize];
+            let mut t = Similarity::IDENTITY;
+            let mut regions = Vec::new();
+            for &r in &params.radii {
+                let radius = r * face;
+                // The region follows the landmark as the regional transform moves it: select
+                // around the landmark's rest position (regions are a property of the source).
+                let mut idx = src_tree.within(p, radius);
+                if idx.len() < params.min_region_vertices {
+                    break;
+                }
+                idx.sort_unstable();
+                let n_region = idx.len();
+                let step = n_region.div_ceil(params.max_region_points.max(1));
+                let idx: Vec<u32> = idx.into_iter().step_by(step.max(1)).collect();
+                let pts: Vec<DVec3> = idx.iter().map(|&i| aligned[i as usize]).collect();
+                let nrm: Vec<DVec3> = idx.iter().map(|&i| normals[i as usize]).collect();
+                let res = icp::icp(Cloud { points: &pts, normals: Some(&nrm) }, target, t, &params.icp)?;
+                t = res.target_from_source;
+                regions.push(RegionStep { radius_abs: radius, vertices: n_region, icp: res });
+            }
+            let moved = t.apply(p);
+            let hit = bvh
+                .closest_point(moved, f64::INFINITY)
+                .ok_or_else(|| Error::mesh("target", "no triangles to snap landmarks to"))?;
+            let (fitness, rmse) = regions.last().map_or((0.0, f64::INFINITY), |s| (s.icp.fitness, s.icp.rmse_abs));
+            let rel = rmse / (0.01 * face);
+            Ok(LandmarkMatch {
+                name: l.name.clone(),
+                vertex: l.vertex,
+                target: TargetLandmark {
+                    name: l.name.clone(),
+                    position: hit.point.to_array(),
+                    triangle: Some(hit.triangle),
+                    barycentric: Some(hit.barycentric.to_array()),
+                },
+                residual_abs: hit.distance,
+                region_rmse_abs: rmse,
+                moved_abs: hit.point.distance(p),
+                confidence: (fitness / (1.0 + rel * rel)).clamp(0.0, 1.0),
+                regions,
+                given: false,
+            })
+        })
+        .collect()
+}

@@ -1,1 +1,370 @@
-//! (in progress)
+//! The registration pipeline: initial alignment → landmark correspondence → landmark TPS →
+//! dense refinement → fitting error.
+//!
+//! `Mode::Seed` is the founding document's pipeline exactly (landmarks + TPS only);
+//! `Mode::Refined` (default) adds the dense refinement.
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use glam::DVec3;
+use serde::Serialize;
+
+use crate::align::{self, AlignParams, Alignment};
+use crate::bvh::Bvh;
+use crate::icp::{self, Cloud, IcpParams, IcpTarget};
+use crate::landmarks::{self, LandmarkMatch, LandmarkSearchParams, SourceLandmark, TargetLandmark};
+use crate::metrics::{self, ErrorStats};
+use crate::refine::{self, RefineParams, RefineStage, RefineTarget};
+use crate::spatial::PointTree;
+use crate::tps::Tps;
+use crate::{Error, Mesh, Progress, Result};
+
+/// Which pipeline to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// The document's pipeline: landmark correspondence + TPS only.
+    Seed,
+    /// Seed + dense non-rigid refinement onto the scan.
+    #[default]
+    Refined,
+}
+
+/// Every parameter of a registration, with documented defaults.
+#[derive(Debug, Clone, Serialize)]
+pub struct RegisterParams {
+    /// Seed or refined. Default refined.
+    pub mode: Mode,
+    /// Automatic alignment (used when no target landmarks are given).
+    pub align: AlignParams,
+    /// Similarity ICP polishing a landmark-based alignment (lengths relative to the target
+    /// diagonal). Default: 50 iterations, 25 % trimming, normals within 60°, with scale.
+    pub alignment_icp: IcpParams,
+    /// Regional-ICP landmark search.
+    pub landmark_search: LandmarkSearchParams,
+    /// λ of the landmark TPS relative to the source diagonal. Default 0 (interpolating, as the
+    /// document does).
+    pub tps_regularization: f64,
+    /// Dense refinement (refined mode).
+    pub refine: RefineParams,
+    /// Face-area gate of the fitting error, relative to the target diagonal. Default 0.02.
+    pub face_gate: f64,
+}
+
+impl Default for RegisterParams {
+    fn default() -> Self {
+        RegisterParams {
+            mode: Mode::Refined,
+            align: AlignParams::default(),
+            alignment_icp: IcpParams {
+                max_iterations: 50,
+                trim_fraction: 0.25,
+                max_normal_angle: Some(60f64.to_radians()),
+                estimate_scale: true,
+                ..Default::default()
+            },
+            landmark_search: LandmarkSearchParams::default(),
+            tps_regularization: 0.0,
+            refine: RefineParams::default(),
+            face_gate: 0.02,
+        }
+    }
+}
+
+/// Names of the inputs, for error messages and the report.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct InputNames {
+    /// Source mesh.
+    pub source: String,
+    /// Source landmark file.
+    pub source_landmarks: String,
+    /// Target mesh.
+    pub target: String,
+    /// Target landmark file, if any.
+    pub target_landmarks: Option<String>,
+}
+
+/// What a registration needs.
+pub struct RegisterInput<'a> {
+    /// The clean source face.
+    pub source: &'a Mesh,
+    /// Its landmarks (vertex ids).
+    pub source_landmarks: &'a [SourceLandmark],
+    /// The scan.
+    pub target: &'a Mesh,
+    /// Known target landmark positions (matched to the source's by name), if any.
+    pub target_landmarks: Option<&'a [TargetLandmark]>,
+    /// Names for messages.
+    pub names: InputNames,
+}
+
+/// Wall time of one stage.
+#[derive(Debug, Clone, Serialize)]
+pub struct Timing {
+    /// Stage name.
+    pub stage: String,
+    /// Seconds.
+    pub seconds: f64,
+}
+
+/// Something the run did not do, and why.
+#[derive(Debug, Clone, Serialize)]
+pub struct Skipped {
+    /// Stage name.
+    pub stage: String,
+    /// Why.
+    pub reason: String,
+}
+
+/// Summary of the landmark stage.
+#[derive(Debug, Clone, Serialize)]
+pub struct LandmarkSummary {
+    /// Landmarks given by the user (by name).
+    pub given: usize,
+    /// Landmarks found by the regional search.
+    pub searched: usize,
+    /// Statistics of the search residuals (distance to the surface), relative to the target diagonal.
+    pub residual: ErrorStats,
+    /// Mean confidence of the searched landmarks.
+    pub mean_confidence: f64,
+}
+
+/// Everything a registration measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct RegisterReport {
+    /// fr-core version.
+    pub version: &'static str,
+    /// Inputs.
+    pub inputs: InputNames,
+    /// Parameters used.
+    pub params: RegisterParams,
+    /// Source vertex / triangle counts.
+    pub source_vertices: usize,
+    /// Source triangles.
+    pub source_triangles: usize,
+    /// Target vertices.
+    pub target_vertices: usize,
+    /// Target triangles.
+    pub target_triangles: usize,
+    /// Target bounding-box diagonal D (target units): the unit of relative figures.
+    pub target_diagonal: f64,
+    /// Initial alignment.
+    pub alignment: Alignment,
+    /// Landmark stage summary.
+    pub landmark_summary: LandmarkSummary,
+    /// Every landmark's match, residual and confidence.
+    pub landmarks: Vec<LandmarkMatch>,
+    /// Surface error after the landmark TPS (the seed result), relative to D.
+    pub seed_surface_error: ErrorStats,
+    /// Refinement stages (empty in seed mode).
+    pub refine_stages: Vec<RefineStage>,
+    /// Surface error of the output, relative to D (the document's E is `surface_error.mean_abs`).
+    pub surface_error: ErrorStats,
+    /// Face-area vertices of the output.
+    pub face_area_vertices: usize,
+    /// Stage wall times.
+    pub timings: Vec<Timing>,
+    /// What was skipped and why.
+    pub skipped: Vec<Skipped>,
+}
+
+/// The result of a registration.
+pub struct Registration {
+    /// The fitted source: source topology and UVs, target frame.
+    pub fitted: Mesh,
+    /// Seed (landmark TPS) positions, for comparison.
+    pub seed_positions: Vec<DVec3>,
+    /// One target landmark per source landmark, same names and order.
+    pub target_landmarks: Vec<TargetLandmark>,
+    /// The landmark TPS (rest source → target).
+    pub landmark_tps: Tps,
+    /// Per fitted vertex: face area?
+    pub face_area: Vec<bool>,
+    /// Everything measured.
+    pub report: RegisterReport,
+}
+
+struct Clock<'a> {
+    timings: Vec<Timing>,
+    t: Instant,
+    progress: Option<Progress<'a>>,
+}
+
+impl Clock<'_> {
+    fn start(&mut self, stage: &str) {
+        if let Some(p) = self.progress {
+            p(stage, 0, 1);
+        }
+        self.t = Instant::now();
+    }
+    fn stop(&mut self, stage: &str) {
+        self.timings.push(Timing { stage: stage.to_string(), seconds: self.t.elapsed().as_secs_f64() });
+        if let Some(p) = self.progress {
+            p(stage, 1, 1);
+        }
+    }
+}
+
+/// Registers the source onto the target.
+pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option<Progress>) -> Result<Registration> {
+    let names = &input.names;
+    input.source.validate(&names.source)?;
+    input.target.validate(&names.target)?;
+    landmarks::validate_source(input.source_landmarks, input.source, &names.source_landmarks)?;
+    if input.source_landmarks.len() < 4 {
+        return Err(Error::landmarks(&names.source_landmarks, format!("the TPS needs at least 4 landmarks, got {}", input.source_landmarks.len())));
+    }
+    let src_lm_pts: Vec<DVec3> = input.source_landmarks.iter().map(|l| input.source.positions[l.vertex as usize]).collect();
+    crate::tps::check_control_points(&src_lm_pts, &names.source_landmarks)?;
+    let given: HashMap<&str, &TargetLandmark> = match input.target_landmarks {
+        Some(t) => {
+            let what = names.target_landmarks.clone().unwrap_or_else(|| "target landmarks".into());
+            let by_name: HashMap<&str, &TargetLandmark> = t.iter().map(|l| (l.name.as_str(), l)).collect();
+            let matched = input.source_landmarks.iter().filter(|l| by_name.contains_key(l.name.as_str())).count();
+            if matched < 3 {
+                return Err(Error::landmarks(&what, format!("only {matched} of its names match source landmarks; at least 3 are needed")));
+            }
+            if let Some(l) = t.iter().find(|l| !l.point().is_finite()) {
+                return Err(Error::landmarks(&what, format!("landmark {:?} has a non-finite position", l.name)));
+            }
+            by_name
+        }
+        None => HashMap::new(),
+    };
+
+    let mut clock = Clock { timings: Vec::new(), t: Instant::now(), progress };
+    let mut skipped = Vec::new();
+    let source = input.source;
+    let target = input.target;
+    let diag = target.bounds().diagonal();
+
+    clock.start("spatial_index");
+    let tree = PointTree::new(&target.positions);
+    let target_normals = target.vertex_normals();
+    let bvh = Bvh::from_mesh(target);
+    let face_normals = target.face_normals();
+    let border = target.border_vertices();
+    clock.stop("spatial_index");
+
+    clock.start("alignment");
+    let alignment = if given.is_empty() {
+        align::automatic(source, target, &tree, &target_normals, &params.align)?
+    } else {
+        let what = names.target_landmarks.clone().unwrap_or_default();
+        let (s, d): (Vec<DVec3>, Vec<DVec3>) = input
+            .source_landmarks
+            .iter()
+            .filter_map(|l| given.get(l.name.as_str()).map(|t| (source.positions[l.vertex as usize], t.point())))
+            .unzip();
+        let init = align::from_landmarks(&s, &d, &what)?;
+        let src_normals = source.vertex_normals();
+        let r = icp::icp(
+            Cloud { points: &source.positions, normals: Some(&src_normals) },
+            IcpTarget { tree: &tree, normals: Some(&target_normals) },
+            init,
+            &params.alignment_icp,
+        )?;
+        Alignment { target_from_source: r.target_from_source, method: "landmarks", hypotheses: 1, score: r.fitness, runner_up_score: 0.0, icp: Some(r) }
+    };
+    let aligned: Vec<DVec3> = source.positions.iter().map(|&p| alignment.target_from_source.apply(p)).collect();
+    clock.stop("alignment");
+
+    clock.start("landmarks");
+    let to_search: Vec<SourceLandmark> = input.source_landmarks.iter().filter(|l| !given.contains_key(l.name.as_str())).cloned().collect();
+    let mut found: HashMap<String, LandmarkMatch> = if to_search.is_empty() {
+        skipped.push(Skipped { stage: "landmark_search".into(), reason: "every source landmark has a given target position".into() });
+        HashMap::new()
+    } else {
+        landmarks::search(source, &aligned, &to_search, &tree, &target_normals, &bvh, &params.landmark_search)?
+            .into_iter()
+            .map(|m| (m.name.clone(), m))
+            .collect()
+    };
+    let matches: Vec<LandmarkMatch> = input
+        .source_landmarks
+        .iter()
+        .map(|l| match given.get(l.name.as_str()) {
+            Some(t) => Ok({
+                let d = bvh.closest_point(t.point(), f64::INFINITY).map_or(f64::INFINITY, |h| h.distance);
+                LandmarkMatch {
+                    name: l.name.clone(),
+                    vertex: l.vertex,
+                    target: (*t).clone(),
+                    residual_abs: d,
+                    region_rmse_abs: 0.0,
+                    moved_abs: t.point().distance(aligned[l.vertex as usize]),
+                    confidence: 1.0,
+                    regions: Vec::new(),
+                    given: true,
+                }
+            }),
+            None => found.remove(&l.name).ok_or_else(|| Error::numerical("landmarks", format!("no match for {:?}", l.name))),
+        })
+        .collect::<Result<_>>()?;
+    let searched: Vec<&LandmarkMatch> = matches.iter().filter(|m| !m.given).collect();
+    let landmark_summary = LandmarkSummary {
+        given: matches.len() - searched.len(),
+        searched: searched.len(),
+        residual: metrics::stats(&searched.iter().map(|m| m.residual_abs).collect::<Vec<_>>(), diag),
+        mean_confidence: if searched.is_empty() { 1.0 } else { searched.iter().map(|m| m.confidence).sum::<f64>() / searched.len() as f64 },
+    };
+    clock.stop("landmarks");
+
+    clock.start("tps");
+    let lm_dst: Vec<DVec3> = matches.iter().map(|m| m.target.point()).collect();
+    let landmark_tps = Tps::fit(&src_lm_pts, &lm_dst, params.tps_regularization * source.bounds().diagonal())?;
+    let seed_positions = landmark_tps.warp(&source.positions);
+    clock.stop("tps");
+    let seed_err = metrics::surface_error(&seed_positions, &bvh, &target.triangles, &border, params.face_gate, diag);
+
+    let mut refine_stages = Vec::new();
+    let positions = match params.mode {
+        Mode::Seed => {
+            skipped.push(Skipped { stage: "refine".into(), reason: "mode seed: landmarks + TPS only".into() });
+            seed_positions.clone()
+        }
+        Mode::Refined => {
+            clock.start("refine");
+            let lm_pairs: Vec<(u32, DVec3)> = matches.iter().map(|m| (m.vertex, m.target.point())).collect();
+            let rt = RefineTarget { mesh: target, bvh: &bvh, face_normals: &face_normals, border: &border };
+            let r = refine::refine(source, &seed_positions, &lm_pairs, &rt, &params.refine)?;
+            refine_stages = r.stages;
+            clock.stop("refine");
+            r.positions
+        }
+    };
+
+    clock.start("metrics");
+    let err = metrics::surface_error(&positions, &bvh, &target.triangles, &border, params.face_gate, diag);
+    clock.stop("metrics");
+
+    let report = RegisterReport {
+        version: crate::VERSION,
+        inputs: names.clone(),
+        params: params.clone(),
+        source_vertices: source.positions.len(),
+        source_triangles: source.triangles.len(),
+        target_vertices: target.positions.len(),
+        target_triangles: target.triangles.len(),
+        target_diagonal: diag,
+        alignment,
+        landmark_summary,
+        landmarks: matches.clone(),
+        seed_surface_error: seed_err.stats,
+        refine_stages,
+        surface_error: err.stats,
+        face_area_vertices: err.stats.count,
+        timings: clock.timings,
+        skipped,
+    };
+    Ok(Registration {
+        fitted: source.with_positions(positions),
+        seed_positions,
+        target_landmarks: matches.into_iter().map(|m| m.target).collect(),
+        landmark_tps,
+        face_area: err.face_area,
+        report,
+    })
+}
+

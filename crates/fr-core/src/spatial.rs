@@ -1,1 +1,127 @@
-//! (in progress)
+//! k-d tree over points (kiddo), built once and queried many times (every ICP iteration,
+//! every regional search).
+
+use glam::DVec3;
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
+
+use crate::Aabb;
+
+/// An immutable k-d tree over a point set.
+pub struct PointTree {
+    tree: Option<ImmutableKdTree<f64, 3>>,
+    points: Vec<DVec3>,
+    bounds: Aabb,
+}
+
+impl PointTree {
+    /// Builds the tree (the points are copied). Non-finite points must be rejected before.
+    pub fn new(points: &[DVec3]) -> PointTree {
+        let arr: Vec<[f64; 3]> = points.iter().map(|p| p.to_array()).collect();
+        // kiddo fails only on an empty slice (or more than u32::MAX points): no tree, every
+        // query answers None.
+        let tree = if arr.is_empty() { None } else { ImmutableKdTree::new_from_slice(&arr).ok() };
+        PointTree { tree, points: points.to_vec(), bounds: Aabb::from_points(points) }
+    }
+
+    /// The indexed points.
+    pub fn points(&self) -> &[DVec3] {
+        &self.points
+    }
+
+    /// Bounding box of the points.
+    pub fn bounds(&self) -> Aabb {
+        self.bounds
+    }
+
+    /// Nearest point: `(index, squared distance)`, `None` for an empty tree.
+    #[inline]
+    pub fn nearest(&self, p: DVec3) -> Option<(u32, f64)> {
+        let r = self.tree.as_ref()?.query(&p.to_array()).nearest_one::<SquaredEuclidean<f64>>().execute();
+        Some((r.item, r.distance))
+    }
+
+    /// Nearest point of every query, in parallel, order preserved.
+    pub fn nearest_batch(&self, ps: &[DVec3]) -> Vec<Option<(u32, f64)>> {
+        ps.par_iter().with_min_len(256).map(|&p| self.nearest(p)).collect()
+    }
+
+    /// Indices of all points within `radius_abs` of `p` (unsorted).
+    pub fn within(&self, p: DVec3, radius_abs: f64) -> Vec<u32> {
+        let Some(tree) = &self.tree else { return Vec::new() };
+        tree.query(&p.to_array())
+            .within::<SquaredEuclidean<f64>>(radius_abs * radius_abs)
+            .unsorted()
+            .execute()
+            .into_iter()
+            .map(|r| r.item)
+            .collect()
+    }
+}
+
+/// Deterministic farthest-point sampling: `k` indices spread evenly over `points`, starting from
+/// the point farthest from the centroid. Returns all indices when `k ≥ points.len()`.
+pub fn farthest_point_sample(points: &[DVec3], k: usize) -> Vec<u32> {
+    if k >= points.len() {
+        return (0..points.len() as u32).collect();
+    }
+    if k == 0 {
+        return Vec::new();
+    }
+    let c = points.iter().copied().sum::<DVec3>() / points.len() as f64;
+    let first = argmax(points.iter().map(|p| p.distance_squared(c)));
+    let mut out = vec![first as u32];
+    let mut d: Vec<f64> = points.iter().map(|p| p.distance_squared(points[first])).collect();
+    while out.len() < k {
+        let i = argmax(d.iter().copied());
+        out.push(i as u32);
+        let pi = points[i];
+        d.par_iter_mut().with_min_len(4096).zip(points.par_iter()).for_each(|(di, p)| *di = di.min(p.distance_squared(pi)));
+    }
+    out
+}
+
+/// Index of the largest value (first one on ties).
+fn argmax(values: impl Iterator<Item = f64>) -> usize {
+    let mut best = (0, f64::NEG_INFINITY);
+    for (i, v) in values.enumerate() {
+        if v > best.1 {
+            best = (i, v);
+        }
+    }
+    best.0
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn farthest_point_sample_spreads_and_is_deterministic() {
+        let pts: Vec<DVec3> = (0..100).map(|i| DVec3::new(i as f64, 0.0, 0.0)).collect();
+        let s = farthest_point_sample(&pts, 3);
+        assert_eq!(s, vec![0, 99, 49]);
+        assert_eq!(farthest_point_sample(&pts, 500).len(), 100);
+    }
+
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn agrees_with_brute_force() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let pts: Vec<DVec3> = (0..3000).map(|_| DVec3::new(rng.random(), rng.random(), rng.random())).collect();
+        let tree = PointTree::new(&pts);
+        for _ in 0..500 {
+            let q = DVec3::new(rng.random(), rng.random(), rng.random()) * 1.4 - 0.2;
+            let (i, d2) = tree.nearest(q).unwrap();
+            let best = pts.iter().map(|p| p.distance_squared(q)).fold(f64::INFINITY, f64::min);
+            assert_eq!(d2, best);
+            assert_eq!(pts[i as usize].distance_squared(q), best);
+            let mut w = tree.within(q, 0.1);
+            w.sort();
+            let bf: Vec<u32> = (0..pts.len() as u32).filter(|&k| pts[k as usize].distance_squared(q) <= 0.01).collect();
+            assert_eq!(w, bf);
+        }
+        assert!(PointTree::new(&[]).nearest(DVec3::ZERO).is_none());
+    }
+}

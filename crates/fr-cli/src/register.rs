@@ -1,0 +1,209 @@
+//! `fr register`: argument validation, input loading, the pipeline, atomic outputs, the report.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::ValueEnum;
+use fr_core::io;
+use fr_core::pipeline::{self, InputNames, Mode, RegisterInput, RegisterParams};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+
+/// A usage problem found by the CLI itself (exit code 2).
+#[derive(Debug)]
+pub struct UsageError(pub String);
+
+impl std::fmt::Display for UsageError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for UsageError {}
+
+fn usage(msg: impl Into<String>) -> anyhow::Error {
+    anyhow::Error::new(UsageError(msg.into()))
+}
+
+/// Pipeline mode on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ModeArg {
+    /// The founding document's pipeline exactly: landmark correspondence + TPS.
+    Seed,
+    /// Seed + dense non-rigid refinement so the face lies on the scan (default).
+    Refined,
+}
+
+/// Arguments of `fr register`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct RegisterArgs {
+    /// Source face mesh (.obj, .glb/.gltf or .ply): the clean model whose topology and UVs are kept.
+    #[arg(long, value_name = "SRC")]
+    pub src: PathBuf,
+    /// Target scan (.obj, .glb/.gltf or .ply), in any unit, position and orientation.
+    #[arg(long, value_name = "TGT")]
+    pub tgt: PathBuf,
+    /// Source landmarks: {"landmarks": [{"name": "...", "vertex": N}, ...]} (0-based vertex ids).
+    #[arg(long, value_name = "SRC_LM.json")]
+    pub src_landmarks: PathBuf,
+    /// Known target landmark positions: {"landmarks": [{"name": "...", "position": [x, y, z]}]},
+    /// matched to the source landmarks by name (at least 3). Without it the alignment and every
+    /// landmark are found automatically; landmarks missing from the file are searched.
+    #[arg(long, value_name = "TGT_LM.json")]
+    pub tgt_landmarks: Option<PathBuf>,
+    /// seed: landmarks + TPS only (the document's method); refined: + dense refinement.
+    #[arg(long, value_enum, default_value_t = ModeArg::Refined)]
+    pub mode: ModeArg,
+    /// Output folder (created if missing): registered.obj, registered.glb,
+    /// landmarks_target.json, report.json.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// No progress output.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Report written by the CLI: the pipeline's report plus what the CLI did.
+#[derive(Serialize)]
+struct CliReport<'a> {
+    tool: &'static str,
+    command: &'static str,
+    arguments: Vec<String>,
+    inputs: Inputs,
+    outputs: Vec<String>,
+    threads: usize,
+    /// Wall time of the whole command, seconds (reading, registration, writing).
+    total_seconds: f64,
+    /// Reading inputs, seconds.
+    read_seconds: f64,
+    /// Registration (fr-core pipeline), seconds.
+    register_seconds: f64,
+    /// Writing outputs, seconds.
+    write_seconds: f64,
+    registration: &'a fr_core::pipeline::RegisterReport,
+}
+
+#[derive(Serialize)]
+struct Inputs {
+    src: String,
+    tgt: String,
+    src_landmarks: String,
+    tgt_landmarks: Option<String>,
+}
+
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    }
+}
+
+/// Runs `fr register`.
+pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
+    const OUTPUTS: [&str; 4] = ["registered.obj", "registered.glb", "landmarks_target.json", "report.json"];
+    let mut inputs = vec![&args.src, &args.tgt, &args.src_landmarks];
+    if let Some(t) = &args.tgt_landmarks {
+        inputs.push(t);
+    }
+    if args.out.exists() && !args.out.is_dir() {
+        return Err(usage(format!("--out {}: exists and is not a folder", args.out.display())));
+    }
+    for name in OUTPUTS.iter().chain(&["registered.mtl"]) {
+        let o = args.out.join(name);
+        if let Some(i) = inputs.iter().find(|i| same_file(i, &o)) {
+            return Err(usage(format!("--out {}: would overwrite the input {}", args.out.display(), i.display())));
+        }
+    }
+
+    let show = !args.quiet && std::io::stderr().is_terminal();
+    let t_read = Instant::now();
+    let limits = io::Limits::default();
+    let source = io::read_mesh(&args.src, &limits)?;
+    let source_landmarks = io::read_source_landmarks(&args.src_landmarks)?;
+    let target = io::read_mesh(&args.tgt, &limits)?;
+    let target_landmarks = args.tgt_landmarks.as_ref().map(io::read_target_landmarks).transpose()?;
+    let read_seconds = t_read.elapsed().as_secs_f64();
+
+    let params = RegisterParams { mode: if args.mode == ModeArg::Seed { Mode::Seed } else { Mode::Refined }, ..Default::default() };
+    let names = InputNames {
+        source: args.src.display().to_string(),
+        source_landmarks: args.src_landmarks.display().to_string(),
+        target: args.tgt.display().to_string(),
+        target_landmarks: args.tgt_landmarks.as_ref().map(|p| p.display().to_string()),
+    };
+    let input = RegisterInput {
+        source: &source,
+        source_landmarks: &source_landmarks,
+        target: &target,
+        target_landmarks: target_landmarks.as_deref(),
+        names,
+    };
+    let bar = show.then(|| {
+        let b = ProgressBar::new_spinner();
+        b.set_style(ProgressStyle::with_template("{spinner} {elapsed_precise} {msg}").unwrap_or_else(|_| ProgressStyle::default_spinner()));
+        b.enable_steady_tick(std::time::Duration::from_millis(100));
+        b
+    });
+    let bar_ref = Mutex::new(bar.clone());
+    let progress = move |stage: &str, done: u64, total: u64| {
+        if let Ok(b) = bar_ref.lock() {
+            if let Some(b) = b.as_ref() {
+                b.set_message(if done < total { format!("{stage}…") } else { format!("{stage} done") });
+            }
+        }
+    };
+    let t_reg = Instant::now();
+    let reg = pipeline::register(&input, &params, Some(&progress));
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    let reg = reg?;
+    let register_seconds = t_reg.elapsed().as_secs_f64();
+
+    let t_write = Instant::now();
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create the output folder {}", args.out.display()))?;
+    let out = |n: &str| args.out.join(n);
+    io::write_obj(out("registered.obj"), &reg.fitted, None)?;
+    io::write_glb(out("registered.glb"), &reg.fitted, &io::GlbOptions::default())?;
+    io::write_target_landmarks(out("landmarks_target.json"), &reg.target_landmarks)?;
+    let write_seconds = t_write.elapsed().as_secs_f64();
+    let report = CliReport {
+        tool: "fr",
+        command: "register",
+        arguments: std::env::args().skip(1).collect(),
+        inputs: Inputs {
+            src: args.src.display().to_string(),
+            tgt: args.tgt.display().to_string(),
+            src_landmarks: args.src_landmarks.display().to_string(),
+            tgt_landmarks: args.tgt_landmarks.as_ref().map(|p| p.display().to_string()),
+        },
+        outputs: OUTPUTS.iter().map(|s| s.to_string()).collect(),
+        threads: rayon_threads(),
+        total_seconds: started.elapsed().as_secs_f64(),
+        read_seconds,
+        register_seconds,
+        write_seconds,
+        registration: &reg.report,
+    };
+    io::write_json(out("report.json"), &report)?;
+    if !args.quiet {
+        let e = &reg.report.surface_error;
+        eprintln!(
+            "fr: registered {} vertices in {:.2} s: surface error median {:.4} % of D ({:.3e} abs), {} face-area vertices; outputs in {}",
+            reg.fitted.positions.len(),
+            report.total_seconds,
+            100.0 * e.median,
+            e.median_abs,
+            e.count,
+            args.out.display()
+        );
+    }
+    Ok(())
+}
+
+fn rayon_threads() -> usize {
+    std::env::var("RAYON_NUM_THREADS").ok().and_then(|s| s.parse().ok()).unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
