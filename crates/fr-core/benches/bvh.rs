@@ -1,6 +1,7 @@
 //! BVH benchmarks on a generated, closed, noise-displaced torus of 500 000 triangles:
 //! build, 1M line casts from points near the surface along their normals (texture transfer),
-//! and 1M closest points near the surface (registration, fitting error).
+//! and 1M closest points near the surface (registration, fitting error). Queries are in random
+//! order; the batch calls sort them into Morton order internally (included in the timings).
 //!
 //! Run briefly: `cargo bench -p fr-core --bench bvh -- --warm-up-time 1 --measurement-time 3`.
 
@@ -94,8 +95,8 @@ fn bench(c: &mut Criterion) {
     g.throughput(Throughput::Elements(QUERIES as u64));
     g.bench_function("line_hits_1M", |b| b.iter(|| bvh.line_hits(black_box(&origins), black_box(&dirs), max_t)));
 
-    // Registration: closest points from points within 2% of the diagonal, no distance limit.
-    let (points, _) = near_surface(&mesh, 0.02 * diag, 2);
+    // Registration: closest points from points within 1% of the diagonal, no distance limit.
+    let (points, _) = near_surface(&mesh, 0.01 * diag, 2);
     g.bench_function("closest_points_1M", |b| {
         b.iter(|| bvh.closest_points(black_box(&points), f64::INFINITY))
     });

@@ -25,20 +25,22 @@ use crate::{Error, Mesh, Result};
 /// Parameters of the automatic alignment.
 #[derive(Debug, Clone, Serialize)]
 pub struct AlignParams {
-    /// Number of rotation hypotheses (spread over SO(3)). Default 192.
+    /// Number of rotation hypotheses (spread over SO(3)). Default 96.
     pub rotations: usize,
     /// Scale hypotheses, as multiples of (target diagonal / source diagonal).
-    /// Default [0.45, 0.6, 0.8, 1.0] (a face inside a head-and-shoulders scan is about half of it).
+    /// Default [0.5, 0.85] (a face inside a head-and-shoulders scan is about half of it; the ICP
+    /// estimates scale, so a coarse grid suffices).
     pub scales: Vec<f64>,
-    /// Source points in the coarse stage. Default 200.
+    /// Source points in the coarse stage. Default 150.
     pub coarse_points: usize,
-    /// ICP iterations per hypothesis in the coarse stage. Default 8.
+    /// ICP iterations per hypothesis in the coarse stage. Default 6.
     pub coarse_iterations: usize,
-    /// Hypotheses kept for the fine stage. Default 8.
+    /// Hypotheses kept for the fine stage. Default 3.
     pub keep: usize,
-    /// Source points in the fine stage. Default 1500.
+    /// Source points in the fine stage. Default 500.
     pub fine_points: usize,
-    /// ICP iterations in the fine stage. Default 60.
+    /// ICP iterations in the fine stage (the scale converges slowly on partial scans).
+    /// Default 150.
     pub fine_iterations: usize,
     /// Fraction of worst pairs trimmed in each ICP iteration. Default 0.25.
     pub trim_fraction: f64,
@@ -47,21 +49,28 @@ pub struct AlignParams {
     /// Inlier gate of the score, relative to the scaled source's bounding-box diagonal.
     /// Default 0.015.
     pub inlier_distance: f64,
+    /// Correspondence gate of the fine stage, relative to the target diagonal. Default 0.1.
+    pub fine_max_distance: f64,
+    /// Fraction trimmed in the fine stage, which is symmetric and drops pairs ending on either
+    /// side's border (so partial scans and scans larger than the face both fit). Default 0.1.
+    pub fine_trim_fraction: f64,
 }
 
 impl Default for AlignParams {
     fn default() -> Self {
         AlignParams {
-            rotations: 192,
-            scales: vec![0.45, 0.6, 0.8, 1.0],
-            coarse_points: 200,
-            coarse_iterations: 8,
-            keep: 8,
-            fine_points: 1500,
-            fine_iterations: 60,
+            rotations: 96,
+            scales: vec![0.5, 0.85],
+            coarse_points: 150,
+            coarse_iterations: 6,
+            keep: 3,
+            fine_points: 500,
+            fine_iterations: 150,
             trim_fraction: 0.25,
             max_normal_angle: 60f64.to_radians(),
             inlier_distance: 0.015,
+            fine_max_distance: 0.1,
+            fine_trim_fraction: 0.1,
         }
     }
 }
@@ -82,6 +91,8 @@ pub struct Alignment {
     pub runner_up_score: f64,
     /// The final ICP.
     pub icp: Option<IcpResult>,
+    /// Wall time of the coarse and fine stages (automatic only), seconds.
+    pub stage_seconds: [f64; 2],
 }
 
 /// Umeyama fit of landmark pairs; needs ≥ 3 pairs, not collinear.
@@ -148,15 +159,30 @@ fn score(t: &Similarity, pts: &[DVec3], nrm: &[DVec3], target: &Target, gate_abs
     inliers as f64 / pts.len().max(1) as f64
 }
 
-/// Fully automatic alignment of `source` onto `target` (any unit, position, orientation).
-/// `target_tree` indexes the target's vertices; `target_normals` are its vertex normals.
-pub fn automatic(source: &Mesh, target: &Mesh, target_tree: &PointTree, target_normals: &[DVec3], params: &AlignParams) -> Result<Alignment> {
+/// The target side of an alignment: its mesh, a k-d tree over its vertices, their unit normals
+/// and border flags.
+pub struct AlignTarget<'a> {
+    /// The target mesh.
+    pub mesh: &'a Mesh,
+    /// k-d tree over its vertices.
+    pub tree: &'a PointTree,
+    /// Vertex normals.
+    pub normals: &'a [DVec3],
+    /// Border vertices.
+    pub border: &'a [bool],
+}
+
+/// Fully automatic alignment of `source` onto the target (any unit, position, orientation).
+pub fn automatic(source: &Mesh, target: &AlignTarget, params: &AlignParams) -> Result<Alignment> {
+    let (target_tree, target_normals) = (target.tree, target.normals);
+    let target_mesh = target.mesh;
     if params.rotations == 0 || params.scales.is_empty() || params.keep == 0 {
         return Err(Error::input("alignment parameters", "need at least one rotation, one scale and one kept hypothesis"));
     }
     let src_normals = source.vertex_normals();
+    let src_border = source.border_vertices();
     let src_diag = source.bounds().diagonal();
-    let tgt_diag = target.bounds().diagonal();
+    let tgt_diag = target_mesh.bounds().diagonal();
     // Front direction of the source: the area-weighted mean normal of an open face mesh.
     let front = source
         .face_normals()
@@ -168,14 +194,19 @@ pub fn automatic(source: &Mesh, target: &Mesh, target_tree: &PointTree, target_n
         })
         .sum::<DVec3>()
         .normalize_or(DVec3::Z);
-    let pick = |k: usize| -> (Vec<DVec3>, Vec<DVec3>) {
+    let pick = |k: usize| -> (Vec<DVec3>, Vec<DVec3>, Vec<bool>) {
         let idx = farthest_point_sample(&source.positions, k);
-        (idx.iter().map(|&i| source.positions[i as usize]).collect(), idx.iter().map(|&i| src_normals[i as usize]).collect())
+        (
+            idx.iter().map(|&i| source.positions[i as usize]).collect(),
+            idx.iter().map(|&i| src_normals[i as usize]).collect(),
+            idx.iter().map(|&i| src_border[i as usize]).collect(),
+        )
     };
-    let (coarse, coarse_n) = pick(params.coarse_points);
-    let (fine, fine_n) = pick(params.fine_points);
-    let tgt_sample_idx = farthest_point_sample(&target.positions, 4000);
-    let tgt_sample: Vec<DVec3> = tgt_sample_idx.iter().map(|&i| target.positions[i as usize]).collect();
+    let (coarse, coarse_n, _) = pick(params.coarse_points);
+    let (fine, fine_n, fine_b) = pick(params.fine_points);
+    // Support points and the centroid from an even stride over the target (≤ 20 000 points).
+    let stride = target_mesh.positions.len().div_ceil(20_000).max(1);
+    let tgt_sample: Vec<DVec3> = target_mesh.positions.iter().step_by(stride).copied().collect();
     let src_front_point = *source.positions.iter().max_by(|a, b| a.dot(front).total_cmp(&b.dot(front))).unwrap_or(&DVec3::ZERO);
     let src_centroid = source.positions.iter().copied().sum::<DVec3>() / source.positions.len().max(1) as f64;
     let tgt_centroid = tgt_sample.iter().copied().sum::<DVec3>() / tgt_sample.len().max(1) as f64;
@@ -192,7 +223,7 @@ pub fn automatic(source: &Mesh, target: &Mesh, target_tree: &PointTree, target_n
         }
     }
     let target_s = Target { tree: target_tree, normals: target_normals };
-    let icp_target = IcpTarget { tree: target_tree, normals: Some(target_normals) };
+    let icp_target = IcpTarget { tree: target_tree, normals: Some(target_normals), border: Some(target.border) };
     let cos_min = params.max_normal_angle.cos();
     let coarse_icp = IcpParams {
         max_iterations: params.coarse_iterations,
@@ -202,10 +233,11 @@ pub fn automatic(source: &Mesh, target: &Mesh, target_tree: &PointTree, target_n
         ..Default::default()
     };
     let scale_ok = |t: &Similarity| t.scale > 0.25 * s0 * params.scales.iter().copied().fold(f64::INFINITY, f64::min) && t.scale < 1.5 * s0;
+    let t0 = std::time::Instant::now();
     let mut coarse_results: Vec<(f64, Similarity)> = hyps
         .par_iter()
         .map(|h| {
-            let r = icp::icp(Cloud { points: &coarse, normals: Some(&coarse_n) }, icp_target, *h, &coarse_icp);
+            let r = icp::icp(Cloud { points: &coarse, normals: Some(&coarse_n), border: None }, icp_target, *h, &coarse_icp);
             match r {
                 Ok(r) if scale_ok(&r.target_from_source) => {
                     let t = r.target_from_source;
@@ -217,19 +249,29 @@ pub fn automatic(source: &Mesh, target: &Mesh, target_tree: &PointTree, target_n
         .collect();
     // Best first; ties by hypothesis order (stable sort) so the result is deterministic.
     coarse_results.sort_by(|a, b| b.0.total_cmp(&a.0));
-    let fine_icp = IcpParams { max_iterations: params.fine_iterations, ..coarse_icp };
+    let t_coarse = t0.elapsed().as_secs_f64();
+    let t1 = std::time::Instant::now();
+    let fine_icp = IcpParams {
+        max_iterations: params.fine_iterations,
+        max_correspondence_distance: params.fine_max_distance,
+        trim_fraction: params.fine_trim_fraction,
+        symmetric: true,
+        reject_border: true,
+        ..coarse_icp
+    };
     let mut fine_results: Vec<(f64, IcpResult)> = coarse_results
         .iter()
         .take(params.keep)
         .collect::<Vec<_>>()
         .par_iter()
         .filter_map(|(_, t)| {
-            let r = icp::icp(Cloud { points: &fine, normals: Some(&fine_n) }, icp_target, *t, &fine_icp).ok()?;
+            let r = icp::icp(Cloud { points: &fine, normals: Some(&fine_n), border: Some(&fine_b) }, icp_target, *t, &fine_icp).ok()?;
             let tf = r.target_from_source;
             scale_ok(&tf).then(|| (score(&tf, &fine, &fine_n, &target_s, params.inlier_distance * src_diag * tf.scale, cos_min), r))
         })
         .collect();
     fine_results.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let stage_seconds = [t_coarse, t1.elapsed().as_secs_f64()];
     let Some((best_score, best)) = fine_results.first().cloned() else {
         return Err(Error::numerical("alignment", "no alignment hypothesis converged: is the target a face?"));
     };
@@ -239,7 +281,7 @@ pub fn automatic(source: &Mesh, target: &Mesh, target_tree: &PointTree, target_n
         t.apply(src_centroid).distance(c_best) > 0.05 * src_diag * bt.scale || (t.rotation.transpose() * bt.rotation).to_cols_array().iter().zip(DMat3::IDENTITY.to_cols_array()).any(|(a, b)| (a - b).abs() > 0.1)
     };
     let runner_up_score = fine_results.iter().skip(1).find(|(_, r)| different(&r.target_from_source)).map_or(0.0, |r| r.0);
-    Ok(Alignment { target_from_source: bt, method: "automatic", hypotheses: hyps.len(), score: best_score, runner_up_score, icp: Some(best) })
+    Ok(Alignment { target_from_source: bt, method: "automatic", hypotheses: hyps.len(), score: best_score, runner_up_score, icp: Some(best), stage_seconds })
 }
 
 #[cfg(test)]

@@ -26,9 +26,9 @@
 //!
 //! - **Build**: top-down binned SAH (16 bins per axis, all three axes), leaves of at most
 //!   [`MAX_LEAF`] triangles, subtrees of more than a few thousand triangles built in parallel
-//!   (`rayon::join`; the result is identical to a sequential build). Below depth 32 the build
-//!   switches to median splits, which bounds the depth (≤ 62 for any `u32` triangle count) and
-//!   hence the fixed traversal stack. Degenerate (zero-area) triangles are kept: closest-point
+//!   (`rayon::join`; the result is identical to a sequential build). From depth 32 on the build
+//!   uses median splits, which bounds the depth (≤ 62 for any `u32` triangle count) and hence
+//!   the fixed traversal stack. Degenerate (zero-area) triangles are kept: closest-point
 //!   queries find them; rays never hit them (they have no interior). Triangles with a non-finite
 //!   corner are dropped (see [`Bvh::len`]).
 //! - **Closest point on a triangle**: the Voronoi-region method (Ericson, *Real-Time Collision
@@ -49,6 +49,10 @@
 //!   their entry key; a node is skipped when its key exceeds the best found so far, and the
 //!   best shrinks as hits are found. Ray boxes use the slab test with `t` widened by a relative
 //!   `1e-15` (Ize, *Robust BVH ray traversal*, JCGT 2013).
+//! - **Batches** ([`Bvh::closest_points`], [`Bvh::line_hits`], …) of 2048 queries or more run in
+//!   Morton order of their query points (sorted internally, results scattered back to input
+//!   order), so that consecutive queries on a thread share cached nodes and triangles: 2–3×
+//!   faster for incoherent input, a few percent of overhead for coherent input.
 //!
 //! # Layout and precision
 //!
@@ -69,13 +73,16 @@
 //! [`Bvh::new`]; barycentrics `(w0, w1, w2)` refer to its corners `a, b, c` and sum to 1 (up to
 //! rounding): `point = w0·a + w1·b + w2·c`.
 
+// `!(x > 0.0)` and friends are deliberate: they are also true for NaN, which must be rejected.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use glam::DVec3;
 use rayon::prelude::*;
 
 use crate::mesh::{Aabb, Mesh};
 
 /// Most triangles in a leaf.
-pub const MAX_LEAF: usize = 4;
+pub const MAX_LEAF: usize = 8;
 /// SAH bins per axis.
 const BINS: usize = 16;
 /// Depth from which the build uses median splits (bounds the depth to ≤ 62).
@@ -85,9 +92,11 @@ const STACK: usize = 64;
 /// Subtrees with more triangles than this are built in parallel.
 const PAR_BUILD: usize = 4096;
 /// Relative cost of a traversal step (two box tests) against one triangle test, for the SAH.
-const C_TRAV: f64 = 1.0;
+const C_TRAV: f64 = 3.0;
 /// Relative widening of ray–box parameter intervals (≥ 2γ₃ of Ize 2013).
 const SLAB_WIDEN: f64 = 1e-15;
+/// Batches at least this large run in Morton order of their query points.
+const BATCH_SORT_MIN: usize = 2048;
 /// Below this `sin²` of the corner angle a triangle is treated as degenerate (edges only).
 const DEGENERATE_SIN2: f64 = 1e-20;
 
@@ -117,14 +126,14 @@ pub struct RayHit {
     pub barycentric: DVec3,
 }
 
-/// A node: `f32` box rounded outward. Interior (`count == 0`): the children are the node pair
-/// `index`. Leaf: triangles `index .. index + count` in leaf order.
+/// A node: `f32` box rounded outward (`bb[0]` min corner, `bb[1]` max corner). Interior
+/// (`count == 0`): the children are the node pair `index`. Leaf: triangles
+/// `index .. index + count` in leaf order.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 #[repr(C)]
 struct Node {
-    min: [f32; 3],
+    bb: [[f32; 3]; 2],
     index: u32,
-    max: [f32; 3],
     count: u32,
 }
 
@@ -320,9 +329,8 @@ fn make_node(lo: DVec3, hi: DVec3, pad: f64, index: u32, count: u32) -> Node {
     let lo = lo - DVec3::splat(pad);
     let hi = hi + DVec3::splat(pad);
     Node {
-        min: [f32_down(lo.x), f32_down(lo.y), f32_down(lo.z)],
+        bb: [[f32_down(lo.x), f32_down(lo.y), f32_down(lo.z)], [f32_up(hi.x), f32_up(hi.y), f32_up(hi.z)]],
         index,
-        max: [f32_up(hi.x), f32_up(hi.y), f32_up(hi.z)],
         count,
     }
 }
@@ -460,7 +468,11 @@ fn edge_fn(px: f64, py: f64, qx: f64, qy: f64) -> f64 {
 #[derive(Clone, Copy)]
 struct RayPre {
     org: DVec3,
-    inv: DVec3,
+    /// Origin and inverse direction per axis, for the slab test.
+    o: [f64; 3],
+    inv: [f64; 3],
+    /// Per axis: which box corner (0 min, 1 max) the ray enters that slab through.
+    near: [usize; 3],
     kx: usize,
     ky: usize,
     kz: usize,
@@ -478,9 +490,13 @@ impl RayPre {
         if dir[kz] < 0.0 {
             std::mem::swap(&mut kx, &mut ky);
         }
+        let inv = (DVec3::ONE / dir).to_array();
         RayPre {
             org,
-            inv: DVec3::ONE / dir,
+            o: org.to_array(),
+            inv,
+            // Sign bit, not `< 0`: a −0 component has inverse −∞ and enters through the max side.
+            near: inv.map(|v| v.is_sign_negative() as usize),
             kx,
             ky,
             kz,
@@ -519,18 +535,21 @@ impl RayPre {
         Some((t, u, v, w, inv_det))
     }
 
-    /// Parameter interval `[t_near, t_far]` of the line inside the node's box (NaN-free
-    /// ignoring of axes where the origin lies on a slab plane of a parallel ray), widened.
+    /// Parameter interval of the line inside the node's box, intersected with `[lower, upper]`
+    /// and widened (Ize 2013); `near > far` when it misses. An axis whose slab test is 0·∞
+    /// (origin on a slab plane of a ray parallel to it) gives NaN and is ignored: the compare-
+    /// selects below keep the running value. Conservative either way.
     #[inline(always)]
-    fn slab(&self, n: &Node) -> (f64, f64) {
-        let tx0 = (n.min[0] as f64 - self.org.x) * self.inv.x;
-        let tx1 = (n.max[0] as f64 - self.org.x) * self.inv.x;
-        let ty0 = (n.min[1] as f64 - self.org.y) * self.inv.y;
-        let ty1 = (n.max[1] as f64 - self.org.y) * self.inv.y;
-        let tz0 = (n.min[2] as f64 - self.org.z) * self.inv.z;
-        let tz1 = (n.max[2] as f64 - self.org.z) * self.inv.z;
-        let near = tx0.min(tx1).max(ty0.min(ty1)).max(tz0.min(tz1));
-        let far = tx0.max(tx1).min(ty0.max(ty1)).min(tz0.max(tz1));
+    fn slab(&self, n: &Node, lower: f64, upper: f64) -> (f64, f64) {
+        let mut near = lower;
+        let mut far = upper;
+        for k in 0..3 {
+            let s = self.near[k] & 1;
+            let t0 = (n.bb[s][k] as f64 - self.o[k]) * self.inv[k];
+            let t1 = (n.bb[s ^ 1][k] as f64 - self.o[k]) * self.inv[k];
+            near = if t0 > near { t0 } else { near };
+            far = if t1 < far { t1 } else { far };
+        }
         (near - near.abs() * SLAB_WIDEN, far + far.abs() * SLAB_WIDEN)
     }
 }
@@ -538,9 +557,53 @@ impl RayPre {
 /// Squared distance from `p` to the node's box (0 inside).
 #[inline(always)]
 fn box_dist2(n: &Node, p: DVec3) -> f64 {
-    let lo = DVec3::new(n.min[0] as f64, n.min[1] as f64, n.min[2] as f64);
-    let hi = DVec3::new(n.max[0] as f64, n.max[1] as f64, n.max[2] as f64);
+    let [lo, hi] = n.bb.map(|c| DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64));
     (lo - p).max(p - hi).max(DVec3::ZERO).length_squared()
+}
+
+/// Spreads the low 21 bits of `x` to every third bit.
+#[inline]
+fn spread3(x: u64) -> u64 {
+    let mut x = x & 0x1f_ffff;
+    x = (x | x << 32) & 0x1f_0000_0000_ffff;
+    x = (x | x << 16) & 0x1f_0000_ff00_00ff;
+    x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
+    x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
+    (x | x << 2) & 0x1249_2492_4924_9249
+}
+
+/// Runs `f(i)` for `i in 0..n` in parallel and returns the results in index order. With
+/// `points` (one per query, `n` of them) and a large batch, the queries run in Morton order of
+/// their points within `bounds`, so that consecutive queries on a thread touch the same nodes
+/// and triangles (2–3× faster for incoherent input); each result is unchanged by the order.
+fn run_batch<T: Send + Sync + Copy>(
+    n: usize,
+    points: impl Fn(usize) -> DVec3 + Sync,
+    bounds: Aabb,
+    f: impl Fn(usize) -> Option<T> + Sync,
+) -> Vec<Option<T>> {
+    if n < BATCH_SORT_MIN || n > u32::MAX as usize {
+        return (0..n).into_par_iter().with_min_len(64).map(&f).collect();
+    }
+    let size = bounds.size();
+    let cells = ((1u64 << 21) - 1) as f64;
+    let scale = DVec3::select(size.cmpgt(DVec3::ZERO), DVec3::splat(cells) / size, DVec3::ZERO);
+    let mut keys: Vec<(u64, u32)> = (0..n)
+        .into_par_iter()
+        .with_min_len(1024)
+        .map(|i| {
+            // NaN maps to cell 0 (`as` saturates); such queries answer None anyway.
+            let c = ((points(i) - bounds.min) * scale).clamp(DVec3::ZERO, DVec3::splat(cells));
+            (spread3(c.x as u64) | spread3(c.y as u64) << 1 | spread3(c.z as u64) << 2, i as u32)
+        })
+        .collect();
+    keys.par_sort_unstable();
+    let sorted: Vec<Option<T>> = keys.par_iter().with_min_len(64).map(|&(_, i)| f(i as usize)).collect();
+    let mut out = vec![None; n];
+    for (&(_, i), r) in keys.iter().zip(sorted) {
+        out[i as usize] = r;
+    }
+    out
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -682,9 +745,10 @@ impl Bvh {
         }
     }
 
-    /// [`Bvh::closest_point`] for every query, in parallel (rayon), order preserved.
+    /// [`Bvh::closest_point`] for every query, in parallel (rayon), order preserved (large
+    /// batches are processed in Morton order internally; results are identical).
     pub fn closest_points(&self, ps: &[DVec3], max_dist_abs: f64) -> Vec<Option<ClosestPoint>> {
-        ps.par_iter().with_min_len(64).map(|&p| self.closest_point(p, max_dist_abs)).collect()
+        run_batch(ps.len(), |i| ps[i], self.bounds, |i| self.closest_point(ps[i], max_dist_abs))
     }
 
     /// First hit along `origin + t·dir` for `t ∈ [t_min, t_max]` (inclusive; `dir` need not be
@@ -713,11 +777,12 @@ impl Bvh {
         self.cast::<true, _>(origin, dir, -max_t, max_t, &accept)
     }
 
-    /// [`Bvh::line_hit`] for every `(origins[i], dirs[i])`, in parallel, order preserved.
+    /// [`Bvh::line_hit`] for every `(origins[i], dirs[i])`, in parallel, order preserved (large
+    /// batches run in Morton order of the origins internally; results are identical).
     /// Panics if the slices differ in length.
     pub fn line_hits(&self, origins: &[DVec3], dirs: &[DVec3], max_t: f64) -> Vec<Option<RayHit>> {
         assert_eq!(origins.len(), dirs.len(), "line_hits: origins and dirs differ in length");
-        origins.par_iter().zip(dirs.par_iter()).with_min_len(64).map(|(&o, &d)| self.line_hit(o, d, max_t)).collect()
+        run_batch(origins.len(), |i| origins[i], self.bounds, |i| self.line_hit(origins[i], dirs[i], max_t))
     }
 
     /// [`Bvh::line_hit_filtered`] for every query; `accept(query, triangle, t)` gets the query's
@@ -730,13 +795,9 @@ impl Bvh {
         accept: impl Fn(usize, u32, f64) -> bool + Sync,
     ) -> Vec<Option<RayHit>> {
         assert_eq!(origins.len(), dirs.len(), "line_hits_filtered: origins and dirs differ in length");
-        origins
-            .par_iter()
-            .zip(dirs.par_iter())
-            .with_min_len(64)
-            .enumerate()
-            .map(|(q, (&o, &d))| self.cast::<true, _>(o, d, -max_t, max_t, &|f, t| accept(q, f, t)))
-            .collect()
+        run_batch(origins.len(), |i| origins[i], self.bounds, |q| {
+            self.cast::<true, _>(origins[q], dirs[q], -max_t, max_t, &|f, t| accept(q, f, t))
+        })
     }
 
     /// Ray (`LINE = false`: key `t`, `t ∈ [lo, hi]`) or line (`LINE = true`: key `|t|`,
@@ -760,10 +821,7 @@ impl Bvh {
 
         // Entry key of a node's box for the current best, NaN when it can be skipped.
         let enter = |n: &Node, best_key: f64| -> f64 {
-            let (tn, tf) = pre.slab(n);
-            let lower = if LINE { -best_key } else { lo };
-            let a = tn.max(lower);
-            let b = tf.min(best_key);
+            let (a, b) = pre.slab(n, if LINE { -best_key } else { lo }, best_key);
             if !(a <= b) {
                 f64::NAN
             } else if !LINE || a > 0.0 {
@@ -924,7 +982,8 @@ mod tests {
     #[test]
     fn empty_bvh_answers_none() {
         for bvh in [Bvh::new(&[], &[]), Bvh::new(&[DVec3::splat(f64::NAN), B, C], &[[0, 1, 2]])] {
-            assert!(bvh.is_empty() && bvh.len() == 0);
+            assert!(bvh.is_empty());
+            assert_eq!(bvh.len(), 0);
             assert_eq!(bvh.bounds(), Aabb::EMPTY);
             assert!(bvh.closest_point(DVec3::ZERO, f64::INFINITY).is_none());
             assert!(bvh.ray_hit(DVec3::ZERO, DVec3::Z, 0.0, f64::INFINITY).is_none());
@@ -1327,6 +1386,17 @@ mod tests {
         let one = run(1);
         let two = run(2);
         assert!(one == two, "results depend on the thread count");
+        // Large batches run in Morton order internally: still the single-query answers, in order.
+        assert!(ps.len() >= BATCH_SORT_MIN);
+        let bvh = Bvh::new(&pos, &tri);
+        for i in 0..ps.len() {
+            assert_eq!(one.2[i], bvh.closest_point(ps[i], f64::INFINITY));
+            assert_eq!(one.3[i], bvh.line_hit(ps[i], ds[i], f64::INFINITY));
+        }
+        let filt = bvh.line_hits_filtered(&ps, &ds, f64::INFINITY, |q, f, _| (q as u32 ^ f) & 1 == 0);
+        for i in 0..ps.len() {
+            assert_eq!(filt[i], bvh.line_hit_filtered(ps[i], ds[i], f64::INFINITY, |f, _| (i as u32 ^ f) & 1 == 0));
+        }
     }
 
     #[test]

@@ -7,7 +7,11 @@
 //! ```
 //!
 //! over the accepted correspondences C(T): those within the maximum correspondence distance,
-//! with agreeing normals when normals are given, and not among the worst `trim_fraction`.
+//! with agreeing normals when normals are given, not on a border when `reject_border` is set, and
+//! not among the worst `trim_fraction`. With `symmetric`, each target point is also paired with
+//! its nearest transformed source point (gated the same way), so a partial scan (target ⊂ source)
+//! and a scan larger than the face (source ⊂ target) both pull the scale the right way: pairs
+//! ending on the other side's border are outside the overlap and are dropped.
 //! Each iteration finds the nearest target point of every source point (k-d tree, in parallel),
 //! then solves the SVD fit ([`crate::rigid`]). It stops at the first of: `max_iterations`; an
 //! iteration that moves no source point by more than `transformation_epsilon`; a relative change
@@ -40,6 +44,11 @@ pub struct IcpParams {
     pub max_normal_angle: Option<f64>,
     /// Estimate a uniform scale too (Umeyama) instead of a rigid motion. Default false.
     pub estimate_scale: bool,
+    /// Drop pairs whose nearest point is a border point of the other side (needs the border
+    /// flags). Default false.
+    pub reject_border: bool,
+    /// Pair target points with their nearest source point too. Default false.
+    pub symmetric: bool,
 }
 
 impl Default for IcpParams {
@@ -52,6 +61,8 @@ impl Default for IcpParams {
             trim_fraction: 0.0,
             max_normal_angle: None,
             estimate_scale: false,
+            reject_border: false,
+            symmetric: false,
         }
     }
 }
@@ -79,7 +90,8 @@ pub struct IcpResult {
     pub iterations: usize,
     /// Why it stopped.
     pub stop_reason: StopReason,
-    /// Fraction of source points with an accepted correspondence under the final transform.
+    /// Fraction of source points with an accepted (forward) correspondence under the final
+    /// transform.
     pub fitness: f64,
     /// RMS distance of the accepted correspondences under the final transform (target units).
     pub rmse_abs: f64,
@@ -92,6 +104,15 @@ pub struct Cloud<'a> {
     pub points: &'a [DVec3],
     /// Unit normals, one per point.
     pub normals: Option<&'a [DVec3]>,
+    /// Border flags, one per point.
+    pub border: Option<&'a [bool]>,
+}
+
+impl<'a> Cloud<'a> {
+    /// Points only.
+    pub fn new(points: &'a [DVec3]) -> Self {
+        Cloud { points, normals: None, border: None }
+    }
 }
 
 /// Target of an ICP: a k-d tree over its points, with optional unit normals per point.
@@ -101,31 +122,70 @@ pub struct IcpTarget<'a> {
     pub tree: &'a PointTree,
     /// Unit normals, one per tree point.
     pub normals: Option<&'a [DVec3]>,
+    /// Border flags, one per tree point.
+    pub border: Option<&'a [bool]>,
 }
 
-/// Accepted pairs under transform `t`: `(source index, target index, squared distance)`,
-/// sorted by distance (ties by index), trimmed.
-fn correspondences(source: Cloud, target: IcpTarget, t: &Similarity, params: &IcpParams, max_d2: f64) -> Vec<(u32, u32, f64)> {
+impl<'a> IcpTarget<'a> {
+    /// Points only.
+    pub fn new(tree: &'a PointTree) -> Self {
+        IcpTarget { tree, normals: None, border: None }
+    }
+}
+
+/// A pair: transformed-source point, target point, squared distance, tie-break key.
+type Pair = (DVec3, DVec3, f64, u64);
+
+/// Accepted pairs under transform `t`, sorted by distance (ties by a stable key), trimmed.
+fn correspondences(source: Cloud, target: IcpTarget, t: &Similarity, params: &IcpParams, max_d2: f64) -> Vec<Pair> {
     let cos_min = params.max_normal_angle.map(f64::cos);
-    let mut pairs: Vec<(u32, u32, f64)> = (0..source.points.len())
+    let normals_ok = |sn: Option<DVec3>, tn: Option<DVec3>| match (cos_min, sn, tn) {
+        (Some(c), Some(a), Some(b)) => a.dot(b) >= c,
+        _ => true,
+    };
+    let xs: Vec<DVec3> = source.points.par_iter().with_min_len(1024).map(|&p| t.apply(p)).collect();
+    let mut pairs: Vec<Pair> = (0..xs.len())
         .into_par_iter()
         .with_min_len(256)
         .filter_map(|i| {
-            let x = t.apply(source.points[i]);
-            let (j, d2) = target.tree.nearest(x)?;
-            if d2 > max_d2 {
-                return None;
-            }
-            if let (Some(c), Some(sn), Some(tn)) = (cos_min, source.normals, target.normals) {
-                if t.rotate(sn[i]).dot(tn[j as usize]) < c {
-                    return None;
-                }
-            }
-            Some((i as u32, j, d2))
+            let (j, d2) = target.tree.nearest(xs[i])?;
+            let j = j as usize;
+            let ok = d2 <= max_d2
+                && normals_ok(source.normals.map(|n| t.rotate(n[i])), target.normals.map(|n| n[j]))
+                && !(params.reject_border && target.border.is_some_and(|b| b[j]));
+            ok.then(|| (xs[i], target.tree.points()[j], d2, i as u64))
         })
         .collect();
+    if params.symmetric {
+        let src_tree = PointTree::new(&xs);
+        let tp = target.tree.points();
+        // Target points near the transformed source only (its box grown by the gate).
+        let b = src_tree.bounds();
+        let grow = if max_d2.is_finite() { max_d2.sqrt() } else { b.diagonal() };
+        let (lo, hi) = (b.min - DVec3::splat(grow), b.max + DVec3::splat(grow));
+        // At most about twice as many reverse pairs as forward ones: an even stride over the target.
+        let step = (tp.len() / (2 * xs.len()).max(1)).max(1);
+        let reverse: Vec<Pair> = (0..tp.len())
+            .into_par_iter()
+            .step_by(step)
+            .with_min_len(256)
+            .filter_map(|j| {
+                let q = tp[j];
+                if q.cmplt(lo).any() || q.cmpgt(hi).any() {
+                    return None;
+                }
+                let (i, d2) = src_tree.nearest(q)?;
+                let i = i as usize;
+                let ok = d2 <= max_d2
+                    && normals_ok(source.normals.map(|n| t.rotate(n[i])), target.normals.map(|n| n[j]))
+                    && !(params.reject_border && source.border.is_some_and(|b| b[i]));
+                ok.then(|| (xs[i], q, d2, (1u64 << 40) + j as u64))
+            })
+            .collect();
+        pairs.extend(reverse);
+    }
     if params.trim_fraction > 0.0 && pairs.len() > 3 {
-        pairs.sort_by(|a, b| a.2.total_cmp(&b.2).then(a.0.cmp(&b.0)));
+        pairs.sort_by(|a, b| a.2.total_cmp(&b.2).then(a.3.cmp(&b.3)));
         let keep = (((1.0 - params.trim_fraction.clamp(0.0, 1.0)) * pairs.len() as f64).ceil() as usize).max(3);
         pairs.truncate(keep);
     }
@@ -153,9 +213,9 @@ pub fn icp(source: Cloud, target: IcpTarget, init: Similarity, params: &IcpParam
         let mse = pairs.iter().map(|p| p.2).sum::<f64>() / pairs.len() as f64;
         xs.clear();
         qs.clear();
-        for &(i, j, _) in &pairs {
-            xs.push(t.apply(source.points[i as usize]));
-            qs.push(target.tree.points()[j as usize]);
+        for p in &pairs {
+            xs.push(p.0);
+            qs.push(p.1);
         }
         let fit = if params.estimate_scale { rigid::umeyama(&xs, &qs, None) } else { rigid::kabsch(&xs, &qs, None) };
         let Ok(delta) = fit else {
@@ -178,8 +238,9 @@ pub fn icp(source: Cloud, target: IcpTarget, init: Similarity, params: &IcpParam
     }
     let pairs = correspondences(source, target, &t, params, max_d2);
     let n = source.points.len().max(1) as f64;
+    let forward = pairs.iter().filter(|p| p.3 < (1u64 << 40)).count();
     let rmse_abs = if pairs.is_empty() { f64::INFINITY } else { (pairs.iter().map(|p| p.2).sum::<f64>() / pairs.len() as f64).sqrt() };
-    Ok(IcpResult { target_from_source: t, iterations, stop_reason: stop, fitness: pairs.len() as f64 / n, rmse_abs })
+    Ok(IcpResult { target_from_source: t, iterations, stop_reason: stop, fitness: forward as f64 / n, rmse_abs })
 }
 
 #[cfg(test)]
@@ -217,7 +278,7 @@ mod tests {
                 scale: 1.0,
             };
             let source: Vec<DVec3> = target.iter().map(|&q| truth.inverse().apply(q)).collect();
-            let r = icp(Cloud { points: &source, normals: None }, IcpTarget { tree: &tree, normals: None }, Similarity::IDENTITY, &IcpParams { max_iterations: 500, transformation_epsilon: 1e-10, fitness_epsilon: 0.0, ..Default::default() }).unwrap();
+            let r = icp(Cloud::new(&source), IcpTarget::new(&tree), Similarity::IDENTITY, &IcpParams { max_iterations: 500, transformation_epsilon: 1e-10, fitness_epsilon: 0.0, ..Default::default() }).unwrap();
             assert!(r.rmse_abs < 1e-6, "rmse {} after {} its ({:?})", r.rmse_abs, r.iterations, r.stop_reason);
             assert!((r.target_from_source.translation - truth.translation).length() < 1e-5);
             assert_eq!(r.fitness, 1.0);
@@ -232,12 +293,12 @@ mod tests {
         let truth = Similarity { rotation: DMat3::from_rotation_z(0.05), translation: DVec3::new(0.01, -0.02, 0.0), scale: 1.08 };
         let source: Vec<DVec3> = target.iter().map(|&q| truth.inverse().apply(q)).collect();
         let p = IcpParams { estimate_scale: true, max_iterations: 300, ..Default::default() };
-        let r = icp(Cloud { points: &source, normals: None }, IcpTarget { tree: &tree, normals: None }, Similarity::IDENTITY, &p).unwrap();
+        let r = icp(Cloud::new(&source), IcpTarget::new(&tree), Similarity::IDENTITY, &p).unwrap();
         assert!((r.target_from_source.scale - 1.08).abs() < 1e-4, "{:?}", r);
         // A far-away source gets no correspondences within a tiny gate: reported, not an error.
         let far: Vec<DVec3> = source.iter().map(|&p| p + DVec3::splat(10.0)).collect();
         let p = IcpParams { max_correspondence_distance: 0.01, ..Default::default() };
-        let r = icp(Cloud { points: &far, normals: None }, IcpTarget { tree: &tree, normals: None }, Similarity::IDENTITY, &p).unwrap();
+        let r = icp(Cloud::new(&far), IcpTarget::new(&tree), Similarity::IDENTITY, &p).unwrap();
         assert_eq!(r.stop_reason, StopReason::TooFewCorrespondences);
         assert_eq!(r.fitness, 0.0);
     }
@@ -252,7 +313,7 @@ mod tests {
             *p += DVec3::new(0.0, 0.0, 0.5); // 5 % gross outliers
         }
         let p = IcpParams { trim_fraction: 0.1, max_iterations: 100, ..Default::default() };
-        let r = icp(Cloud { points: &source, normals: None }, IcpTarget { tree: &tree, normals: None }, Similarity::IDENTITY, &p).unwrap();
+        let r = icp(Cloud::new(&source), IcpTarget::new(&tree), Similarity::IDENTITY, &p).unwrap();
         assert!((r.target_from_source.translation - truth.translation).length() < 1e-6, "{:?}", r);
     }
 }

@@ -76,12 +76,13 @@ pub struct LandmarkSearchParams {
     /// scan's extent). Default [0.25, 0.17, 0.11, 0.07].
     pub radii: Vec<f64>,
     /// ICP of each region (rigid; lengths relative to the target diagonal).
-    /// Default: 30 iterations, 10 % trimming, normals within 60°.
+    /// Default: 15 iterations, 10 % trimming, normals within 60°, pairs on the target's border
+    /// dropped.
     pub icp: IcpParams,
     /// Regions with fewer source vertices than this stop shrinking. Default 30.
     pub min_region_vertices: usize,
     /// Larger regions are subsampled evenly (every k-th vertex in index order) to at most this
-    /// many points for the ICP. Default 400.
+    /// many points for the ICP. Default 200.
     pub max_region_points: usize,
 }
 
@@ -90,13 +91,14 @@ impl Default for LandmarkSearchParams {
         LandmarkSearchParams {
             radii: vec![0.25, 0.17, 0.11, 0.07],
             icp: IcpParams {
-                max_iterations: 30,
+                max_iterations: 15,
                 trim_fraction: 0.1,
                 max_normal_angle: Some(60f64.to_radians()),
+                reject_border: true,
                 ..Default::default()
             },
             min_region_vertices: 30,
-            max_region_points: 400,
+            max_region_points: 200,
         }
     }
 }
@@ -122,6 +124,10 @@ pub struct LandmarkMatch {
     pub regions: Vec<RegionStep>,
     /// True when the position was given by the user rather than searched.
     pub given: bool,
+    /// Where the landmark vertex ended after the whole registration (refined mode: the fitted
+    /// vertex snapped to the target surface), which is what `landmarks_target.json` holds for
+    /// searched landmarks; `None` until then.
+    pub fitted: Option<TargetLandmark>,
 }
 
 /// One shrinking step of the regional ICP.
@@ -148,6 +154,7 @@ pub fn search(
     landmarks: &[SourceLandmark],
     tree: &PointTree,
     target_normals: &[DVec3],
+    target_border: &[bool],
     bvh: &Bvh,
     params: &LandmarkSearchParams,
 ) -> Result<Vec<LandmarkMatch>> {
@@ -155,7 +162,7 @@ pub fn search(
     let normals = aligned_mesh.vertex_normals();
     let face = aligned_mesh.bounds().diagonal();
     let src_tree = PointTree::new(aligned);
-    let target = IcpTarget { tree, normals: Some(target_normals) };
+    let target = IcpTarget { tree, normals: Some(target_normals), border: Some(target_border) };
     landmarks
         .par_iter()
         .map(|l| {
@@ -176,7 +183,7 @@ pub fn search(
                 let idx: Vec<u32> = idx.into_iter().step_by(step.max(1)).collect();
                 let pts: Vec<DVec3> = idx.iter().map(|&i| aligned[i as usize]).collect();
                 let nrm: Vec<DVec3> = idx.iter().map(|&i| normals[i as usize]).collect();
-                let res = icp::icp(Cloud { points: &pts, normals: Some(&nrm) }, target, t, &params.icp)?;
+                let res = icp::icp(Cloud { points: &pts, normals: Some(&nrm), border: None }, target, t, &params.icp)?;
                 t = res.target_from_source;
                 regions.push(RegionStep { radius_abs: radius, vertices: n_region, icp: res });
             }
@@ -201,6 +208,7 @@ pub fn search(
                 confidence: (fitness / (1.0 + rel * rel)).clamp(0.0, 1.0),
                 regions,
                 given: false,
+                fitted: None,
             })
         })
         .collect()

@@ -39,7 +39,8 @@ pub struct RegisterParams {
     /// Automatic alignment (used when no target landmarks are given).
     pub align: AlignParams,
     /// Similarity ICP polishing a landmark-based alignment (lengths relative to the target
-    /// diagonal). Default: 50 iterations, 25 % trimming, normals within 60°, with scale.
+    /// diagonal). Default: 50 iterations, symmetric, pairs on either border dropped, 10 %
+    /// trimming, gate 0.1, normals within 60°, with scale.
     pub alignment_icp: IcpParams,
     /// Regional-ICP landmark search.
     pub landmark_search: LandmarkSearchParams,
@@ -50,6 +51,9 @@ pub struct RegisterParams {
     pub refine: RefineParams,
     /// Face-area gate of the fitting error, relative to the target diagonal. Default 0.02.
     pub face_gate: f64,
+    /// Landmark → TPS → refinement passes in refined mode; each pass after the first restarts
+    /// the landmark search from the similarity fitted to the previous pass's result. Default 2.
+    pub landmark_passes: usize,
 }
 
 impl Default for RegisterParams {
@@ -59,15 +63,19 @@ impl Default for RegisterParams {
             align: AlignParams::default(),
             alignment_icp: IcpParams {
                 max_iterations: 50,
-                trim_fraction: 0.25,
+                trim_fraction: 0.1,
+                max_correspondence_distance: 0.1,
                 max_normal_angle: Some(60f64.to_radians()),
                 estimate_scale: true,
+                symmetric: true,
+                reject_border: true,
                 ..Default::default()
             },
             landmark_search: LandmarkSearchParams::default(),
             tps_regularization: 0.0,
             refine: RefineParams::default(),
             face_gate: 0.02,
+            landmark_passes: 2,
         }
     }
 }
@@ -130,6 +138,17 @@ pub struct LandmarkSummary {
     pub mean_confidence: f64,
 }
 
+/// One landmark → TPS → refinement pass that was followed by another.
+#[derive(Debug, Clone, Serialize)]
+pub struct PassReport {
+    /// The similarity its landmark search started from.
+    pub target_from_source: crate::rigid::Similarity,
+    /// Surface error after its landmark TPS.
+    pub seed_surface_error: ErrorStats,
+    /// Surface error after its refinement.
+    pub surface_error: ErrorStats,
+}
+
 /// Everything a registration measured.
 #[derive(Debug, Clone, Serialize)]
 pub struct RegisterReport {
@@ -151,7 +170,11 @@ pub struct RegisterReport {
     pub target_diagonal: f64,
     /// Initial alignment.
     pub alignment: Alignment,
-    /// Landmark stage summary.
+    /// Passes before the last (refined mode): the similarity each started from and its errors.
+    pub earlier_passes: Vec<PassReport>,
+    /// The similarity the last pass's landmark search started from.
+    pub final_target_from_source: crate::rigid::Similarity,
+    /// Landmark stage summary (last pass).
     pub landmark_summary: LandmarkSummary,
     /// Every landmark's match, residual and confidence.
     pub landmarks: Vec<LandmarkMatch>,
@@ -175,7 +198,8 @@ pub struct Registration {
     pub fitted: Mesh,
     /// Seed (landmark TPS) positions, for comparison.
     pub seed_positions: Vec<DVec3>,
-    /// One target landmark per source landmark, same names and order.
+    /// One target landmark per source landmark, same names and order: given positions as given,
+    /// searched ones where their vertex ended on the target surface.
     pub target_landmarks: Vec<TargetLandmark>,
     /// The landmark TPS (rest source → target).
     pub landmark_tps: Tps,
@@ -249,7 +273,7 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
 
     clock.start("alignment");
     let alignment = if given.is_empty() {
-        align::automatic(source, target, &tree, &target_normals, &params.align)?
+        align::automatic(source, &align::AlignTarget { mesh: target, tree: &tree, normals: &target_normals, border: &border }, &params.align)?
     } else {
         let what = names.target_landmarks.clone().unwrap_or_default();
         let (s, d): (Vec<DVec3>, Vec<DVec3>) = input
@@ -260,79 +284,91 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
         let init = align::from_landmarks(&s, &d, &what)?;
         let src_normals = source.vertex_normals();
         let r = icp::icp(
-            Cloud { points: &source.positions, normals: Some(&src_normals) },
-            IcpTarget { tree: &tree, normals: Some(&target_normals) },
+            Cloud { points: &source.positions, normals: Some(&src_normals), border: Some(&source.border_vertices()) },
+            IcpTarget { tree: &tree, normals: Some(&target_normals), border: Some(&border) },
             init,
             &params.alignment_icp,
         )?;
-        Alignment { target_from_source: r.target_from_source, method: "landmarks", hypotheses: 1, score: r.fitness, runner_up_score: 0.0, icp: Some(r) }
+        Alignment { target_from_source: r.target_from_source, method: "landmarks", hypotheses: 1, score: r.fitness, runner_up_score: 0.0, icp: Some(r), stage_seconds: [0.0, 0.0] }
     };
-    let aligned: Vec<DVec3> = source.positions.iter().map(|&p| alignment.target_from_source.apply(p)).collect();
     clock.stop("alignment");
 
-    clock.start("landmarks");
-    let to_search: Vec<SourceLandmark> = input.source_landmarks.iter().filter(|l| !given.contains_key(l.name.as_str())).cloned().collect();
-    let mut found: HashMap<String, LandmarkMatch> = if to_search.is_empty() {
-        skipped.push(Skipped { stage: "landmark_search".into(), reason: "every source landmark has a given target position".into() });
-        HashMap::new()
-    } else {
-        landmarks::search(source, &aligned, &to_search, &tree, &target_normals, &bvh, &params.landmark_search)?
-            .into_iter()
-            .map(|m| (m.name.clone(), m))
-            .collect()
+    // Landmarks → TPS (→ refinement). In refined mode the landmark search runs again from the
+    // similarity that best maps the source onto the first pass's fitted face (a far better
+    // start than the initial alignment, whose scale is biased on partial scans).
+    let passes = if params.mode == Mode::Refined { params.landmark_passes.max(1) } else { 1 };
+    let mut target_from_source = alignment.target_from_source;
+    let mut pass_reports = Vec::new();
+    let mut state = None;
+    for pass in 0..passes {
+        let aligned: Vec<DVec3> = source.positions.iter().map(|&p| target_from_source.apply(p)).collect();
+        clock.start("landmarks");
+        let to_search: Vec<SourceLandmark> = input.source_landmarks.iter().filter(|l| !given.contains_key(l.name.as_str())).cloned().collect();
+        let found = if to_search.is_empty() {
+            if pass == 0 {
+                skipped.push(Skipped { stage: "landmark_search".into(), reason: "every source landmark has a given target position".into() });
+            }
+            Vec::new()
+        } else {
+            landmarks::search(source, &aligned, &to_search, &tree, &target_normals, &border, &bvh, &params.landmark_search)?
+        };
+        let matches = merge_matches(input.source_landmarks, &given, found, &aligned, &bvh)?;
+        clock.stop("landmarks");
+
+        clock.start("tps");
+        let lm_dst: Vec<DVec3> = matches.iter().map(|m| m.target.point()).collect();
+        let landmark_tps = Tps::fit(&src_lm_pts, &lm_dst, params.tps_regularization * source.bounds().diagonal())?;
+        let seed_positions = landmark_tps.warp(&source.positions);
+        clock.stop("tps");
+        let seed_err = metrics::surface_error(&seed_positions, &bvh, &target.triangles, &border, params.face_gate, diag);
+
+        let (positions, refine_stages) = match params.mode {
+            Mode::Seed => {
+                skipped.push(Skipped { stage: "refine".into(), reason: "mode seed: landmarks + TPS only".into() });
+                (seed_positions.clone(), Vec::new())
+            }
+            Mode::Refined => {
+                clock.start("refine");
+                let lm_pairs: Vec<(u32, DVec3)> = matches.iter().map(|m| (m.vertex, m.target.point())).collect();
+                let rt = RefineTarget { mesh: target, bvh: &bvh, face_normals: &face_normals, border: &border };
+                let r = refine::refine(source, &seed_positions, &lm_pairs, &rt, &params.refine)?;
+                clock.stop("refine");
+                (r.positions, r.stages)
+            }
+        };
+        if pass + 1 < passes {
+            let err = metrics::surface_error(&positions, &bvh, &target.triangles, &border, params.face_gate, diag);
+            let (s, d): (Vec<DVec3>, Vec<DVec3>) =
+                (0..positions.len()).filter(|&i| err.face_area[i]).map(|i| (source.positions[i], positions[i])).unzip();
+            if let Ok(t) = crate::rigid::umeyama(&s, &d, None) {
+                pass_reports.push(PassReport { target_from_source, seed_surface_error: seed_err.stats, surface_error: err.stats });
+                target_from_source = t;
+            }
+        }
+        state = Some((matches, landmark_tps, seed_positions, seed_err, positions, refine_stages));
+    }
+    let Some((mut matches, landmark_tps, seed_positions, seed_err, positions, refine_stages)) = state else {
+        return Err(Error::numerical("pipeline", "no pass ran"));
     };
-    let matches: Vec<LandmarkMatch> = input
-        .source_landmarks
-        .iter()
-        .map(|l| match given.get(l.name.as_str()) {
-            Some(t) => Ok({
-                let d = bvh.closest_point(t.point(), f64::INFINITY).map_or(f64::INFINITY, |h| h.distance);
-                LandmarkMatch {
-                    name: l.name.clone(),
-                    vertex: l.vertex,
-                    target: (*t).clone(),
-                    residual_abs: d,
-                    region_rmse_abs: 0.0,
-                    moved_abs: t.point().distance(aligned[l.vertex as usize]),
-                    confidence: 1.0,
-                    regions: Vec::new(),
-                    given: true,
-                }
-            }),
-            None => found.remove(&l.name).ok_or_else(|| Error::numerical("landmarks", format!("no match for {:?}", l.name))),
-        })
-        .collect::<Result<_>>()?;
+    // The output landmarks: given ones as given; searched ones where their vertex ended, on the
+    // target surface (in seed mode that is the searched match itself, which the TPS interpolates).
+    for m in matches.iter_mut() {
+        let p = positions[m.vertex as usize];
+        m.fitted = Some(if m.given {
+            m.target.clone()
+        } else {
+            match bvh.closest_point(p, f64::INFINITY) {
+                Some(h) => TargetLandmark { name: m.name.clone(), position: h.point.to_array(), triangle: Some(h.triangle), barycentric: Some(h.barycentric.to_array()) },
+                None => m.target.clone(),
+            }
+        });
+    }
     let searched: Vec<&LandmarkMatch> = matches.iter().filter(|m| !m.given).collect();
     let landmark_summary = LandmarkSummary {
         given: matches.len() - searched.len(),
         searched: searched.len(),
         residual: metrics::stats(&searched.iter().map(|m| m.residual_abs).collect::<Vec<_>>(), diag),
         mean_confidence: if searched.is_empty() { 1.0 } else { searched.iter().map(|m| m.confidence).sum::<f64>() / searched.len() as f64 },
-    };
-    clock.stop("landmarks");
-
-    clock.start("tps");
-    let lm_dst: Vec<DVec3> = matches.iter().map(|m| m.target.point()).collect();
-    let landmark_tps = Tps::fit(&src_lm_pts, &lm_dst, params.tps_regularization * source.bounds().diagonal())?;
-    let seed_positions = landmark_tps.warp(&source.positions);
-    clock.stop("tps");
-    let seed_err = metrics::surface_error(&seed_positions, &bvh, &target.triangles, &border, params.face_gate, diag);
-
-    let mut refine_stages = Vec::new();
-    let positions = match params.mode {
-        Mode::Seed => {
-            skipped.push(Skipped { stage: "refine".into(), reason: "mode seed: landmarks + TPS only".into() });
-            seed_positions.clone()
-        }
-        Mode::Refined => {
-            clock.start("refine");
-            let lm_pairs: Vec<(u32, DVec3)> = matches.iter().map(|m| (m.vertex, m.target.point())).collect();
-            let rt = RefineTarget { mesh: target, bvh: &bvh, face_normals: &face_normals, border: &border };
-            let r = refine::refine(source, &seed_positions, &lm_pairs, &rt, &params.refine)?;
-            refine_stages = r.stages;
-            clock.stop("refine");
-            r.positions
-        }
     };
 
     clock.start("metrics");
@@ -349,6 +385,8 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
         target_triangles: target.triangles.len(),
         target_diagonal: diag,
         alignment,
+        earlier_passes: pass_reports,
+        final_target_from_source: target_from_source,
         landmark_summary,
         landmarks: matches.clone(),
         seed_surface_error: seed_err.stats,
@@ -361,10 +399,40 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
     Ok(Registration {
         fitted: source.with_positions(positions),
         seed_positions,
-        target_landmarks: matches.into_iter().map(|m| m.target).collect(),
+        target_landmarks: matches.into_iter().map(|m| m.fitted.unwrap_or(m.target)).collect(),
         landmark_tps,
         face_area: err.face_area,
         report,
     })
 }
 
+
+/// One match per source landmark, in the source's order: given positions where the user gave
+/// them (snapped distance reported), searched matches for the rest.
+fn merge_matches(
+    source_landmarks: &[SourceLandmark],
+    given: &HashMap<&str, &TargetLandmark>,
+    found: Vec<LandmarkMatch>,
+    aligned: &[DVec3],
+    bvh: &Bvh,
+) -> Result<Vec<LandmarkMatch>> {
+    let mut found: HashMap<String, LandmarkMatch> = found.into_iter().map(|m| (m.name.clone(), m)).collect();
+    source_landmarks
+        .iter()
+        .map(|l| match given.get(l.name.as_str()) {
+            Some(t) => Ok(LandmarkMatch {
+                name: l.name.clone(),
+                vertex: l.vertex,
+                target: (*t).clone(),
+                residual_abs: bvh.closest_point(t.point(), f64::INFINITY).map_or(f64::INFINITY, |h| h.distance),
+                region_rmse_abs: 0.0,
+                moved_abs: t.point().distance(aligned[l.vertex as usize]),
+                confidence: 1.0,
+                regions: Vec::new(),
+                given: true,
+                fitted: None,
+            }),
+            None => found.remove(&l.name).ok_or_else(|| Error::numerical("landmarks", format!("no match for {:?}", l.name))),
+        })
+        .collect()
+}

@@ -130,6 +130,8 @@ struct Doc<'b> {
     limits: Limits,
     root: json::Root,
     buffers: Vec<Cow<'b, [u8]>>,
+    /// Bytes of JSON and buffers read: a bound for data-less accessors.
+    input_bytes: u64,
 }
 
 /// What [`Doc::load`] gathers.
@@ -167,7 +169,7 @@ impl<'b> Doc<'b> {
             }
         }
         let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
-        let mut doc = Doc { path, dir, limits: *limits, root, buffers: Vec::new() };
+        let mut doc = Doc { path, dir, limits: *limits, root, buffers: Vec::new(), input_bytes: json_bytes.len() as u64 };
         let mut buffers = Vec::with_capacity(doc.root.buffers.len().min(1024));
         for (i, b) in doc.root.buffers.iter().enumerate() {
             let declared = b.byte_length.0;
@@ -190,6 +192,7 @@ impl<'b> Doc<'b> {
             };
             buffers.push(data);
         }
+        doc.input_bytes += buffers.iter().map(|b| b.len() as u64).sum::<u64>();
         doc.buffers = buffers;
         Ok(doc)
     }
@@ -250,8 +253,9 @@ impl<'b> Doc<'b> {
     }
 
     /// Reads accessor `index` as `f64`s (normalised integers converted per the spec), flat,
-    /// `count × dims`. Returns (values, dims). `max_count` bounds the element count.
-    fn accessor(&self, index: usize, what: &str, max_count: u64) -> Result<(Vec<f64>, usize)> {
+    /// `count × dims`. Returns (values, dims). `max_count` bounds the element count; `expect`
+    /// is the count it must have, checked before anything is allocated.
+    fn accessor(&self, index: usize, what: &str, expect: Option<usize>, max_count: u64) -> Result<(Vec<f64>, usize)> {
         let acc = self
             .root
             .accessors
@@ -270,7 +274,17 @@ impl<'b> Doc<'b> {
             Checked::Valid(_) => return Err(self.err(format!("{what}: matrix accessors are not supported here"))),
             Checked::Invalid => return Err(self.err(format!("{what}: invalid type"))),
         };
+        if let Some(e) = expect
+            && acc.count.0 != e as u64
+        {
+            return Err(self.err(format!("{what}: {} elements, expected {e}", acc.count.0)));
+        }
         check_limit(self.path, &format!("{what} elements"), acc.count.0, max_count)?;
+        if acc.buffer_view.is_none() {
+            // Zeros (plus sparse values): the count is all the file says, so bound it by the
+            // size of the input rather than let a few bytes demand gigabytes.
+            check_limit(self.path, &format!("{what} elements without a bufferView"), acc.count.0, self.input_bytes.max(1 << 16))?;
+        }
         let count = acc.count.0 as usize;
         let csize = comp.size();
         let elem = csize * dims;
@@ -335,7 +349,7 @@ impl<'b> Doc<'b> {
 
     /// An accessor that must have `dims` components and `count` elements (when given).
     fn accessor_exact(&self, index: usize, what: &str, dims: usize, count: Option<usize>, max_count: u64) -> Result<Vec<f64>> {
-        let (v, d) = self.accessor(index, what, max_count)?;
+        let (v, d) = self.accessor(index, what, count, max_count)?;
         if d != dims {
             return Err(self.err(format!("{what} (accessor {index}): {d} components, expected {dims}")));
         }

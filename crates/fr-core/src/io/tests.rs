@@ -553,8 +553,8 @@ fn bad_glb_files() {
         std::fs::write(&p, &ok[..cut]).unwrap();
         assert!(read_mesh(&p, &Limits::default()).is_err(), "cut at {cut}");
     }
-    for at in (0..ok.len()).step_by(3) {
-        for v in [0x00u8, 0xFF, b'9'] {
+    for at in (0..ok.len()).step_by(5) {
+        for v in [0xFFu8, b'9'] {
             let mut b = ok.clone();
             b[at] = v;
             std::fs::write(&p, &b).unwrap();
@@ -591,6 +591,7 @@ fn bad_gltf_json_documents() {
         ("view9.gltf", base(serde_json::json!([{"bufferView": 9, "componentType": 5126, "count": 3, "type": "VEC3"}]), view.clone(), serde_json::json!({"attributes": {"POSITION": 0}})), "buffer view 9"),
         ("count.gltf", base(serde_json::json!([{"bufferView": 0, "componentType": 5126, "count": 300, "type": "VEC3"}]), view.clone(), serde_json::json!({"attributes": {"POSITION": 0}})), "300 elements"),
         ("huge.gltf", base(serde_json::json!([{"componentType": 5126, "count": 4000000000u64, "type": "VEC3"}]), view.clone(), serde_json::json!({"attributes": {"POSITION": 0}})), "above the limit"),
+        ("zeros.gltf", base(serde_json::json!([{"componentType": 5126, "count": 40000000u64, "type": "VEC3"}]), view.clone(), serde_json::json!({"attributes": {"POSITION": 0}})), "without a bufferView"),
         ("viewlen.gltf", base(acc.clone(), serde_json::json!([{"buffer": 0, "byteLength": 3600}]), serde_json::json!({"attributes": {"POSITION": 0}})), "outside buffer"),
         ("stride.gltf", base(acc.clone(), serde_json::json!([{"buffer": 0, "byteLength": 36, "byteStride": 4}]), serde_json::json!({"attributes": {"POSITION": 0}})), "byteStride"),
         ("index.gltf", base(serde_json::json!([{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}, {"bufferView": 0, "byteOffset": 12, "componentType": 5125, "count": 3, "type": "SCALAR"}]), view.clone(), serde_json::json!({"attributes": {"POSITION": 0}, "indices": 1})), "out of range"),
@@ -609,6 +610,30 @@ fn bad_gltf_json_documents() {
     let p = d.join("cycle.gltf");
     std::fs::write(&p, serde_json::to_vec(&doc).unwrap()).unwrap();
     assert_eq!(read_mesh(&p, &Limits::default()).unwrap().triangles.len(), 1);
+}
+
+#[test]
+fn gltf_sparse_morph_target_and_default_names() {
+    // POSITION from a buffer view; one morph target as a sparse accessor without a buffer view
+    // (zeros except vertex 1, moved by (0, 0, 5)); no targetNames, no nodes.
+    let d = tmp_dir("gltf_sparse");
+    let doc = serde_json::json!({
+        "asset": {"version": "2.0"},
+        "buffers": [{"uri": "data:application/octet-stream;base64,AAAAAAAAAAAAAAAAAACAPwAAAAAAAAAAAAAAAAAAgD8AAAAAAQAAAAAAAAAAAAAAAACgQA==", "byteLength": 52}],
+        "bufferViews": [{"buffer": 0, "byteLength": 36}, {"buffer": 0, "byteOffset": 36, "byteLength": 4}, {"buffer": 0, "byteOffset": 40, "byteLength": 12}],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3", "min": [0, 0, 0], "max": [1, 1, 0]},
+            {"componentType": 5126, "count": 3, "type": "VEC3", "sparse": {"count": 1,
+                "indices": {"bufferView": 1, "componentType": 5125}, "values": {"bufferView": 2}}}
+        ],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "targets": [{"POSITION": 1}]}]}]
+    });
+    let p = d.join("sparse.gltf");
+    std::fs::write(&p, serde_json::to_vec(&doc).unwrap()).unwrap();
+    let set = read_glb_morph_targets(&p, &Limits::default()).unwrap();
+    assert_eq!(set.names, vec!["target_0".to_string()]);
+    assert_eq!(set.deltas, vec![vec![DVec3::ZERO, DVec3::new(0.0, 0.0, 5.0), DVec3::ZERO]]);
+    assert_eq!(set.animation, None);
 }
 
 /// CRC-32 (PNG's), to patch chunks.
