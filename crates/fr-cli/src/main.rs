@@ -115,6 +115,7 @@ fn demo(d: &DemoArgs, started: Instant) -> Result<()> {
         tgt_landmarks: None,
         mode: d.mode,
         out: d.out.clone(),
+        config: None,
         quiet: false,
     };
     register::run(&args, started)?;

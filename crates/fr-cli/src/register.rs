@@ -61,6 +61,11 @@ pub struct RegisterArgs {
     /// landmarks_target.json, report.json.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
+    /// Pipeline parameters as JSON (any subset of the fields of fr-core's `RegisterParams`, e.g.
+    /// {"refine": {"control_points": 800}}); unknown fields are refused. --mode wins over the
+    /// file's "mode". The parameters used are written in report.json.
+    #[arg(long, value_name = "PARAMS.json")]
+    pub config: Option<PathBuf>,
     /// No progress output.
     #[arg(long)]
     pub quiet: bool,
@@ -105,9 +110,7 @@ fn same_file(a: &Path, b: &Path) -> bool {
 pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
     const OUTPUTS: [&str; 4] = ["registered.obj", "registered.glb", "landmarks_target.json", "report.json"];
     let mut inputs = vec![&args.src, &args.tgt, &args.src_landmarks];
-    if let Some(t) = &args.tgt_landmarks {
-        inputs.push(t);
-    }
+    inputs.extend(args.tgt_landmarks.iter().chain(&args.config));
     if args.out.exists() && !args.out.is_dir() {
         return Err(usage(format!("--out {}: exists and is not a folder", args.out.display())));
     }
@@ -127,7 +130,11 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
     let target_landmarks = args.tgt_landmarks.as_ref().map(io::read_target_landmarks).transpose()?;
     let read_seconds = t_read.elapsed().as_secs_f64();
 
-    let params = RegisterParams { mode: if args.mode == ModeArg::Seed { Mode::Seed } else { Mode::Refined }, ..Default::default() };
+    let base: RegisterParams = match &args.config {
+        Some(p) => io::read_json(p)?,
+        None => RegisterParams::default(),
+    };
+    let params = RegisterParams { mode: if args.mode == ModeArg::Seed { Mode::Seed } else { Mode::Refined }, ..base };
     let names = InputNames {
         source: args.src.display().to_string(),
         source_landmarks: args.src_landmarks.display().to_string(),

@@ -23,7 +23,8 @@ use crate::spatial::{farthest_point_sample, PointTree};
 use crate::{Error, Mesh, Result};
 
 /// Parameters of the automatic alignment.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct AlignParams {
     /// Number of rotation hypotheses (spread over SO(3)). Default 96.
     pub rotations: usize,
@@ -253,7 +254,7 @@ pub fn automatic(source: &Mesh, target: &AlignTarget, params: &AlignParams) -> R
     let t1 = std::time::Instant::now();
     let fine_icp = IcpParams {
         max_iterations: params.fine_iterations,
-        max_correspondence_distance: params.fine_max_distance,
+        max_correspondence_distance: Some(params.fine_max_distance),
         trim_fraction: params.fine_trim_fraction,
         symmetric: true,
         reject_border: true,

@@ -26,7 +26,8 @@ use crate::spatial::PointTree;
 use crate::Result;
 
 /// ICP parameters. Lengths are relative to the target's bounding-box diagonal D.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct IcpParams {
     /// Iteration cap. Default 50.
     pub max_iterations: usize,
@@ -35,8 +36,8 @@ pub struct IcpParams {
     pub transformation_epsilon: f64,
     /// Stop when the mean squared error changes by less than this fraction. Default 1e-6.
     pub fitness_epsilon: f64,
-    /// Pairs farther apart than this are ignored (relative to D). Default ∞.
-    pub max_correspondence_distance: f64,
+    /// Pairs farther apart than this are ignored (relative to D). Default `None`: no limit.
+    pub max_correspondence_distance: Option<f64>,
     /// Fraction of the worst pairs dropped each iteration (0 = none, 0.1 = worst 10 %). Default 0.
     pub trim_fraction: f64,
     /// Pairs whose normals differ by more than this angle (radians) are ignored; needs normals
@@ -57,7 +58,7 @@ impl Default for IcpParams {
             max_iterations: 50,
             transformation_epsilon: 1e-6,
             fitness_epsilon: 1e-6,
-            max_correspondence_distance: f64::INFINITY,
+            max_correspondence_distance: None,
             trim_fraction: 0.0,
             max_normal_angle: None,
             estimate_scale: false,
@@ -195,8 +196,7 @@ fn correspondences(source: Cloud, target: IcpTarget, t: &Similarity, params: &Ic
 /// Runs ICP of `source` against `target` from `init`.
 pub fn icp(source: Cloud, target: IcpTarget, init: Similarity, params: &IcpParams) -> Result<IcpResult> {
     let d = target.tree.bounds().diagonal();
-    let max_d = params.max_correspondence_distance * d;
-    let max_d2 = if max_d.is_finite() { max_d * max_d } else { f64::INFINITY };
+    let max_d2 = params.max_correspondence_distance.map_or(f64::INFINITY, |m| (m * d) * (m * d));
     let eps_move = params.transformation_epsilon * d;
     let mut t = init;
     let mut prev_mse = f64::INFINITY;
@@ -297,7 +297,7 @@ mod tests {
         assert!((r.target_from_source.scale - 1.08).abs() < 1e-4, "{:?}", r);
         // A far-away source gets no correspondences within a tiny gate: reported, not an error.
         let far: Vec<DVec3> = source.iter().map(|&p| p + DVec3::splat(10.0)).collect();
-        let p = IcpParams { max_correspondence_distance: 0.01, ..Default::default() };
+        let p = IcpParams { max_correspondence_distance: Some(0.01), ..Default::default() };
         let r = icp(Cloud::new(&far), IcpTarget::new(&tree), Similarity::IDENTITY, &p).unwrap();
         assert_eq!(r.stop_reason, StopReason::TooFewCorrespondences);
         assert_eq!(r.fitness, 0.0);

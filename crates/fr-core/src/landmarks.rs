@@ -69,20 +69,21 @@ pub fn validate_source(landmarks: &[SourceLandmark], mesh: &Mesh, what: &str) ->
 }
 
 /// Parameters of the regional-ICP landmark search (the method's step 1).
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct LandmarkSearchParams {
     /// Region radii, largest first, relative to the *aligned source's* bounding-box diagonal
     /// (the region is a piece of the source face, so it scales with the face, not with the
     /// scan's extent). Default [0.25, 0.17, 0.11, 0.07].
     pub radii: Vec<f64>,
     /// ICP of each region (rigid; lengths relative to the target diagonal).
-    /// Default: 15 iterations, 10 % trimming, normals within 60°, pairs on the target's border
+    /// Default: 30 iterations, transformation epsilon 1e-5, 10 % trimming, normals within 60°, pairs on the target's border
     /// dropped.
     pub icp: IcpParams,
     /// Regions with fewer source vertices than this stop shrinking. Default 30.
     pub min_region_vertices: usize,
     /// Larger regions are subsampled evenly (every k-th vertex in index order) to at most this
-    /// many points for the ICP. Default 200.
+    /// many points for the ICP. Default 1000.
     pub max_region_points: usize,
 }
 
@@ -91,14 +92,15 @@ impl Default for LandmarkSearchParams {
         LandmarkSearchParams {
             radii: vec![0.25, 0.17, 0.11, 0.07],
             icp: IcpParams {
-                max_iterations: 15,
+                max_iterations: 30,
+                transformation_epsilon: 1e-5,
                 trim_fraction: 0.1,
                 max_normal_angle: Some(60f64.to_radians()),
                 reject_border: true,
                 ..Default::default()
             },
             min_region_vertices: 30,
-            max_region_points: 200,
+            max_region_points: 1000,
         }
     }
 }

@@ -21,7 +21,7 @@ use crate::tps::Tps;
 use crate::{Error, Mesh, Progress, Result};
 
 /// Which pipeline to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Mode {
     /// The document's pipeline: landmark correspondence + TPS only.
@@ -32,7 +32,8 @@ pub enum Mode {
 }
 
 /// Every parameter of a registration, with documented defaults.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct RegisterParams {
     /// Seed or refined. Default refined.
     pub mode: Mode,
@@ -52,7 +53,8 @@ pub struct RegisterParams {
     /// Face-area gate of the fitting error, relative to the target diagonal. Default 0.02.
     pub face_gate: f64,
     /// Landmark → TPS → refinement passes in refined mode; each pass after the first restarts
-    /// the landmark search from the similarity fitted to the previous pass's result. Default 2.
+    /// the landmark search from the similarity fitted to the previous pass's result (helps when
+    /// the initial alignment is poor; on the bundled cases it is a wash). Default 1.
     pub landmark_passes: usize,
 }
 
@@ -64,7 +66,7 @@ impl Default for RegisterParams {
             alignment_icp: IcpParams {
                 max_iterations: 50,
                 trim_fraction: 0.1,
-                max_correspondence_distance: 0.1,
+                max_correspondence_distance: Some(0.1),
                 max_normal_angle: Some(60f64.to_radians()),
                 estimate_scale: true,
                 symmetric: true,
@@ -75,7 +77,7 @@ impl Default for RegisterParams {
             tps_regularization: 0.0,
             refine: RefineParams::default(),
             face_gate: 0.02,
-            landmark_passes: 2,
+            landmark_passes: 1,
         }
     }
 }

@@ -27,7 +27,8 @@ use crate::tps::Tps;
 use crate::{Mesh, Result};
 
 /// Refinement parameters.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct RefineParams {
     /// λ of each regularised-TPS stage, relative to the source's bounding-box diagonal (the
     /// kernel φ(r) = r has units of length). Default [0.3, 0.1, 0.03].
