@@ -84,6 +84,9 @@ pub struct RefineStage {
     pub rejected_border: usize,
     /// RMS distance of the accepted pairs before the stage (target units).
     pub rmse_abs: f64,
+    /// Projection passes: vertices kept at their previous position because moving them would
+    /// have flipped a triangle.
+    pub kept_against_folds: usize,
 }
 
 /// Result of the refinement.
@@ -128,7 +131,7 @@ fn pair(x: DVec3, n: DVec3, target: &RefineTarget, gate_abs: f64, cos_min: f64, 
 }
 
 fn tally(kind: &'static str, regularization: Option<f64>, pairs: &[Pair]) -> RefineStage {
-    let mut s = RefineStage { kind, regularization, candidates: pairs.len(), accepted: 0, rejected_distance: 0, rejected_normal: 0, rejected_border: 0, rmse_abs: 0.0 };
+    let mut s = RefineStage { kind, regularization, candidates: pairs.len(), accepted: 0, rejected_distance: 0, rejected_normal: 0, rejected_border: 0, rmse_abs: 0.0, kept_against_folds: 0 };
     let mut sq = 0.0;
     for p in pairs {
         match p {
@@ -143,6 +146,34 @@ fn tally(kind: &'static str, regularization: Option<f64>, pairs: &[Pair]) -> Ref
     }
     s.rmse_abs = if s.accepted > 0 { (sq / s.accepted as f64).sqrt() } else { 0.0 };
     s
+}
+
+/// Moves back to `before` the vertices of every triangle that `after` folded (its normal turned
+/// by more than 60°: projection offsets are small, so such a turn is a fold, not a fit),
+/// repeating until none is left (or 8 rounds).
+/// Returns how many vertices were moved back.
+fn undo_folds(mesh: &Mesh, before: &[DVec3], after: &mut [DVec3]) -> usize {
+    let normal = |p: &[DVec3], t: &[u32; 3]| {
+        let [a, b, c] = t.map(|i| p[i as usize]);
+        (b - a).cross(c - a).normalize_or_zero()
+    };
+    let mut reverted = vec![false; after.len()];
+    for _ in 0..8 {
+        let flipped: Vec<usize> = (0..mesh.triangles.len())
+            .into_par_iter()
+            .filter(|&f| normal(after, &mesh.triangles[f]).dot(normal(before, &mesh.triangles[f])) < 0.5)
+            .collect();
+        if flipped.is_empty() {
+            break;
+        }
+        for f in flipped {
+            for &v in &mesh.triangles[f] {
+                after[v as usize] = before[v as usize];
+                reverted[v as usize] = true;
+            }
+        }
+    }
+    reverted.iter().filter(|&&r| r).count()
 }
 
 /// Refines `fitted` (the landmark-TPS result, one position per `source` vertex) onto the target.
@@ -221,10 +252,15 @@ pub fn refine(source: &Mesh, fitted: &[DVec3], landmarks: &[(u32, DVec3)], targe
                 valid = next_valid;
             }
         }
+        let before = x.clone();
         for ((xi, o), v) in x.iter_mut().zip(&off).zip(&valid) {
             if *v {
                 *xi += *o;
             }
+        }
+        let kept = undo_folds(source, &before, &mut x);
+        if let Some(s) = stages.last_mut() {
+            s.kept_against_folds = kept;
         }
     }
     Ok(Refined { positions: x, tps: last_tps, stages })
