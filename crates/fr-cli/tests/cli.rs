@@ -92,6 +92,8 @@ fn register_writes_every_output_and_a_complete_report() {
     assert_eq!(glb.positions.len(), 9409);
     assert!(glb.positions.iter().zip(&fitted.positions).all(|(a, b)| a.distance(*b) < 1e-4 * (1.0 + b.length())));
 
+    validate_gltf(&out.join("registered.glb"));
+
     // Seed mode runs and reports what it skipped.
     let out2 = d.join("seed");
     let o = fr(&["register", "--mode", "seed", "--quiet", "--src", s(&src), "--src-landmarks", s(&lm), "--tgt", s(&small_target()), "--out", s(&out2)]);
@@ -102,11 +104,15 @@ fn register_writes_every_output_and_a_complete_report() {
 }
 
 #[test]
-fn same_inputs_give_identical_outputs() {
+fn same_inputs_give_identical_outputs_on_any_thread_count() {
     let d = scratch("det");
     let (src, lm) = ict();
-    for o in ["a", "b"] {
-        let r = fr(&["register", "--quiet", "--src", s(&src), "--src-landmarks", s(&lm), "--tgt", s(&small_target()), "--out", s(&d.join(o))]);
+    for (o, threads) in [("a", "1"), ("b", "2")] {
+        let r = Command::new(env!("CARGO_BIN_EXE_fr"))
+            .env("RAYON_NUM_THREADS", threads)
+            .args(["register", "--quiet", "--src", s(&src), "--src-landmarks", s(&lm), "--tgt", s(&small_target()), "--out", s(&d.join(o))])
+            .output()
+            .unwrap();
         assert!(r.status.success());
     }
     for f in ["registered.obj", "registered.glb", "landmarks_target.json"] {
@@ -227,4 +233,17 @@ fn outputs_never_overwrite_inputs() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("overwrite"), "{err}");
     assert_eq!(std::fs::read(&copy).unwrap(), before);
+}
+
+/// Runs the Khronos glTF validator on `glb` when it is installed (scripts/test.sh installs it and
+/// sets FR_REQUIRE_GLTF_VALIDATOR=1, which makes its absence a failure).
+fn validate_gltf(glb: &Path) {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/validate_gltf.mjs");
+    let required = std::env::var_os("FR_REQUIRE_GLTF_VALIDATOR").is_some();
+    match Command::new("node").arg(&script).arg(glb).output() {
+        Ok(o) if o.status.code() == Some(2) && !required => eprintln!("glTF validator not installed: {} not validated", glb.display()),
+        Ok(o) => assert!(o.status.success(), "glTF validator: {}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr)),
+        Err(e) if !required => eprintln!("node not found ({e}): {} not validated", glb.display()),
+        Err(e) => panic!("node not found: {e}"),
+    }
 }
