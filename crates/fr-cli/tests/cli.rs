@@ -247,3 +247,37 @@ fn validate_gltf(glb: &Path) {
         Err(e) => panic!("node not found: {e}"),
     }
 }
+
+#[test]
+fn a_binary_ply_scan_registers_like_the_same_obj() {
+    let d = scratch("ply");
+    let (src, lm) = ict();
+    let mesh = fr_core::io::read_mesh(small_target(), &Default::default()).unwrap();
+    let mut ply = format!(
+        "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty double x\nproperty double y\nproperty double z\nelement face {}\nproperty list uchar int vertex_indices\nend_header\n",
+        mesh.positions.len(),
+        mesh.triangles.len()
+    )
+    .into_bytes();
+    for p in &mesh.positions {
+        for c in p.to_array() {
+            ply.extend_from_slice(&c.to_le_bytes());
+        }
+    }
+    for t in &mesh.triangles {
+        ply.push(3);
+        for i in t {
+            ply.extend_from_slice(&(*i as i32).to_le_bytes());
+        }
+    }
+    let ply_path = d.join("scan.ply");
+    std::fs::write(&ply_path, ply).unwrap();
+    for (tgt, out) in [(ply_path.as_path(), "from_ply"), (small_target().as_path(), "from_obj")] {
+        let o = fr(&["register", "--quiet", "--src", s(&src), "--src-landmarks", s(&lm), "--tgt", s(tgt), "--out", s(&d.join(out))]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    // Same geometry in both files (doubles), so the same fit.
+    let a = std::fs::read(d.join("from_ply/registered.obj")).unwrap();
+    let b = std::fs::read(d.join("from_obj/registered.obj")).unwrap();
+    assert_eq!(a, b, "a PLY scan must register exactly like the same OBJ scan");
+}

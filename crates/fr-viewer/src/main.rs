@@ -29,8 +29,8 @@ fn load(dir: &std::path::Path) -> Result<Summary, String> {
 }
 
 impl eframe::App for ViewerApp {
-    fn update(&mut self, ctx: &egui::Context, _frame: &mut eframe::Frame) {
-        egui::CentralPanel::default().show(ctx, |ui| {
+    fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
+        egui::CentralPanel::default().show(ui, |ui| {
             ui.heading("fr-viewer");
             match (&self.dir, &self.state) {
                 (None, _) => {
