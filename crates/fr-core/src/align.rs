@@ -140,14 +140,8 @@ pub fn rotation_samples(n: usize) -> Vec<DMat3> {
         .collect()
 }
 
-/// Everything the scoring needs about the target.
-struct Target<'a> {
-    tree: &'a PointTree,
-    normals: &'a [DVec3],
-}
-
 /// Inlier fraction of `pts` (with `nrm`) under `t`.
-fn score(t: &Similarity, pts: &[DVec3], nrm: &[DVec3], target: &Target, gate_abs: f64, cos_min: f64) -> f64 {
+fn score(t: &Similarity, pts: &[DVec3], nrm: &[DVec3], target: &AlignTarget, gate_abs: f64, cos_min: f64) -> f64 {
     let g2 = gate_abs * gate_abs;
     let inliers = pts
         .iter()
@@ -175,7 +169,6 @@ pub struct AlignTarget<'a> {
 
 /// Fully automatic alignment of `source` onto the target (any unit, position, orientation).
 pub fn automatic(source: &Mesh, target: &AlignTarget, params: &AlignParams) -> Result<Alignment> {
-    let (target_tree, target_normals) = (target.tree, target.normals);
     let target_mesh = target.mesh;
     if params.rotations == 0 || params.scales.is_empty() || params.keep == 0 {
         return Err(Error::input("alignment parameters", "need at least one rotation, one scale and one kept hypothesis"));
@@ -223,8 +216,7 @@ pub fn automatic(source: &Mesh, target: &AlignTarget, params: &AlignParams) -> R
             hyps.push(Similarity { rotation: r, scale: s, translation: tgt_centroid - s * (r * src_centroid) });
         }
     }
-    let target_s = Target { tree: target_tree, normals: target_normals };
-    let icp_target = IcpTarget { tree: target_tree, normals: Some(target_normals), border: Some(target.border) };
+    let icp_target = IcpTarget { tree: target.tree, normals: Some(target.normals), border: Some(target.border) };
     let cos_min = params.max_normal_angle.cos();
     let coarse_icp = IcpParams {
         max_iterations: params.coarse_iterations,
@@ -242,7 +234,7 @@ pub fn automatic(source: &Mesh, target: &AlignTarget, params: &AlignParams) -> R
             match r {
                 Ok(r) if scale_ok(&r.target_from_source) => {
                     let t = r.target_from_source;
-                    (score(&t, &coarse, &coarse_n, &target_s, params.inlier_distance * src_diag * t.scale, cos_min), t)
+                    (score(&t, &coarse, &coarse_n, target, params.inlier_distance * src_diag * t.scale, cos_min), t)
                 }
                 _ => (0.0, *h),
             }
@@ -268,7 +260,7 @@ pub fn automatic(source: &Mesh, target: &AlignTarget, params: &AlignParams) -> R
         .filter_map(|(_, t)| {
             let r = icp::icp(Cloud { points: &fine, normals: Some(&fine_n), border: Some(&fine_b) }, icp_target, *t, &fine_icp).ok()?;
             let tf = r.target_from_source;
-            scale_ok(&tf).then(|| (score(&tf, &fine, &fine_n, &target_s, params.inlier_distance * src_diag * tf.scale, cos_min), r))
+            scale_ok(&tf).then(|| (score(&tf, &fine, &fine_n, target, params.inlier_distance * src_diag * tf.scale, cos_min), r))
         })
         .collect();
     fine_results.sort_by(|a, b| b.0.total_cmp(&a.0));

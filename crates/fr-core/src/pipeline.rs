@@ -184,6 +184,9 @@ pub struct RegisterReport {
     pub seed_surface_error: ErrorStats,
     /// Refinement stages (empty in seed mode).
     pub refine_stages: Vec<RefineStage>,
+    /// Surface error after the refinement's TPS stages, before its projection passes (which
+    /// put the face-area vertices on the scan), relative to D; `None` in seed mode.
+    pub refine_tps_surface_error: Option<ErrorStats>,
     /// Surface error of the output, relative to D (the document's E is `surface_error.mean_abs`).
     pub surface_error: ErrorStats,
     /// Face-area vertices of the output.
@@ -324,10 +327,10 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
         clock.stop("tps");
         let seed_err = metrics::surface_error(&seed_positions, &bvh, &target.triangles, &border, params.face_gate, diag);
 
-        let (positions, refine_stages) = match params.mode {
+        let (positions, refine_stages, tps_err) = match params.mode {
             Mode::Seed => {
                 skipped.push(Skipped { stage: "refine".into(), reason: "mode seed: landmarks + TPS only".into() });
-                (seed_positions.clone(), Vec::new())
+                (seed_positions.clone(), Vec::new(), None)
             }
             Mode::Refined => {
                 clock.start("refine");
@@ -335,7 +338,8 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
                 let rt = RefineTarget { mesh: target, bvh: &bvh, face_normals: &face_normals, border: &border };
                 let r = refine::refine(source, &seed_positions, &lm_pairs, &rt, &params.refine)?;
                 clock.stop("refine");
-                (r.positions, r.stages)
+                let e = metrics::surface_error(&r.tps_positions, &bvh, &target.triangles, &border, params.face_gate, diag);
+                (r.positions, r.stages, Some(e.stats))
             }
         };
         if pass + 1 < passes {
@@ -347,9 +351,9 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
                 target_from_source = t;
             }
         }
-        state = Some((matches, landmark_tps, seed_positions, seed_err, positions, refine_stages));
+        state = Some((matches, landmark_tps, seed_positions, seed_err, positions, refine_stages, tps_err));
     }
-    let Some((mut matches, landmark_tps, seed_positions, seed_err, positions, refine_stages)) = state else {
+    let Some((mut matches, landmark_tps, seed_positions, seed_err, positions, refine_stages, tps_err)) = state else {
         return Err(Error::numerical("pipeline", "no pass ran"));
     };
     // The output landmarks: given ones as given; searched ones where their vertex ended, on the
@@ -393,6 +397,7 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
         landmarks: matches.clone(),
         seed_surface_error: seed_err.stats,
         refine_stages,
+        refine_tps_surface_error: tps_err,
         surface_error: err.stats,
         face_area_vertices: err.stats.count,
         timings: clock.timings,

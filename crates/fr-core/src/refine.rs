@@ -96,6 +96,8 @@ pub struct Refined {
     pub positions: Vec<DVec3>,
     /// The last TPS stage (rest source → target frame), for Jacobians.
     pub tps: Option<Tps>,
+    /// Positions after the TPS stages, before the projection passes.
+    pub tps_positions: Vec<DVec3>,
     /// Stage reports.
     pub stages: Vec<RefineStage>,
 }
@@ -215,6 +217,7 @@ pub fn refine(source: &Mesh, fitted: &[DVec3], landmarks: &[(u32, DVec3)], targe
         last_tps = Some(tps);
     }
 
+    let tps_positions = x.clone();
     let neighbors = source.vertex_neighbors();
     for pass in 0..params.projection_passes {
         let last = pass + 1 == params.projection_passes;
@@ -263,5 +266,5 @@ pub fn refine(source: &Mesh, fitted: &[DVec3], landmarks: &[(u32, DVec3)], targe
             s.kept_against_folds = kept;
         }
     }
-    Ok(Refined { positions: x, tps: last_tps, stages })
+    Ok(Refined { positions: x, tps: last_tps, tps_positions, stages })
 }
