@@ -8,55 +8,11 @@
 //! Thresholds are the acceptance figures; the ground truth itself measures 0.02–0.03 % D
 //! (remeshed) and 0.05–0.06 % D (scans) surface error, from re-triangulation and scan noise.
 
-use std::path::{Path, PathBuf};
 
 use fr_core::io;
+use fr_tests::{assets, cases, median, register, Case};
 use fr_core::landmarks::TargetLandmark;
 use fr_core::pipeline::{self, InputNames, Mode, RegisterInput, RegisterParams, Registration};
-
-fn assets() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets")
-}
-
-struct Case {
-    name: String,
-    dir: PathBuf,
-    scan: bool,
-}
-
-fn cases() -> Vec<Case> {
-    let mut v = Vec::new();
-    for group in ["ict_remesh_clean", "ict_remesh_fullrot_expr", "ict_scan_expr"] {
-        let g = assets().join("cases").join(group);
-        let mut dirs: Vec<PathBuf> = std::fs::read_dir(&g).unwrap().filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()).collect();
-        dirs.sort();
-        for d in dirs {
-            v.push(Case { name: format!("{group}/{}", d.file_name().unwrap().to_string_lossy()), dir: d, scan: group.contains("scan") });
-        }
-    }
-    assert_eq!(v.len(), 5, "expected the 5 bundled cases");
-    v
-}
-
-fn run(src: &Path, src_lm: &Path, tgt: &Path, tgt_lm: Option<&Path>, mode: Mode) -> Registration {
-    let source = io::read_mesh(src, &io::Limits::default()).unwrap();
-    let sl = io::read_source_landmarks(src_lm).unwrap();
-    let target = io::read_mesh(tgt, &io::Limits::default()).unwrap();
-    let tl = tgt_lm.map(|p| io::read_target_landmarks(p).unwrap());
-    let input = RegisterInput {
-        source: &source,
-        source_landmarks: &sl,
-        target: &target,
-        target_landmarks: tl.as_deref(),
-        names: InputNames { source: src.display().to_string(), source_landmarks: src_lm.display().to_string(), target: tgt.display().to_string(), target_landmarks: tgt_lm.map(|p| p.display().to_string()) },
-    };
-    pipeline::register(&input, &RegisterParams { mode, ..Default::default() }, None).unwrap()
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
 
 fn iod(lms: &[TargetLandmark]) -> f64 {
     let p = |n: &str| lms.iter().find(|l| l.name == n).unwrap().point();
@@ -96,8 +52,8 @@ fn automatic_registration_meets_the_golden_figures() {
     let src_lm = assets().join("ict_face/landmarks.json");
     let mut failures = Vec::new();
     for case in cases() {
-        let refined = run(&src, &src_lm, &case.dir.join("target.obj"), None, Mode::Refined);
-        let seed = run(&src, &src_lm, &case.dir.join("target.obj"), None, Mode::Seed);
+        let refined = register(&src, &src_lm, &case.dir.join("target.obj"), None, Mode::Refined);
+        let seed = register(&src, &src_lm, &case.dir.join("target.obj"), None, Mode::Seed);
         let (m, s) = (measure(&case, &refined), measure(&case, &seed));
         eprintln!(
             "{:32} auto: landmark {:.2} % IOD, correspondence {:.3} % D (seed {:.3}), surface {:.4} % D (seed {:.4})",
@@ -131,7 +87,7 @@ fn registration_with_target_landmarks_meets_the_golden_figures() {
     let mut failures = Vec::new();
     for case in cases() {
         let lm = case.dir.join("target_landmarks.json");
-        let reg = run(&src, &src_lm, &case.dir.join("target.obj"), Some(&lm), Mode::Refined);
+        let reg = register(&src, &src_lm, &case.dir.join("target.obj"), Some(&lm), Mode::Refined);
         let m = measure(&case, &reg);
         eprintln!("{:32} with landmarks: correspondence {:.3} % D, surface {:.4} % D", case.name, 100.0 * m.correspondence_d, 100.0 * m.surface_d);
         if m.correspondence_d > 0.005 {
@@ -147,7 +103,7 @@ fn registration_with_target_landmarks_meets_the_golden_figures() {
 #[test]
 fn ict_onto_lee_perry_smith_automatically() {
     let dir = assets().join("lee_perry_smith");
-    let reg = run(&assets().join("ict_face/ict_face_neutral.obj"), &assets().join("ict_face/landmarks.json"), &dir.join("lee_perry_smith.obj"), None, Mode::Refined);
+    let reg = register(&assets().join("ict_face/ict_face_neutral.obj"), &assets().join("ict_face/landmarks.json"), &dir.join("lee_perry_smith.obj"), None, Mode::Refined);
     let approx = io::read_target_landmarks(dir.join("landmarks_approx.json")).unwrap();
     let iod = iod(&approx);
     let errs: Vec<f64> = approx.iter().map(|a| reg.target_landmarks.iter().find(|f| f.name == a.name).unwrap().point().distance(a.point()) / iod).collect();
@@ -157,4 +113,37 @@ fn ict_onto_lee_perry_smith_automatically() {
     assert!(lm <= 0.06, "landmark median {:.2} % IOD", 100.0 * lm);
     assert!(surf <= 0.001, "surface median {:.4} % D", 100.0 * surf);
     assert!(reg.report.surface_error.count > 5000, "face area too small: {}", reg.report.surface_error.count);
+}
+
+#[test]
+fn lee_perry_smith_in_any_unit_and_pose() {
+    // The same scan turned about an oblique axis by 2.3 rad, scaled ×1000 (as if in mm) and
+    // moved: the automatic alignment must not care.
+    let dir = assets().join("lee_perry_smith");
+    let mut target = io::read_mesh(dir.join("lee_perry_smith.obj"), &io::Limits::default()).unwrap();
+    let t = fr_core::rigid::Similarity {
+        rotation: glam::DMat3::from_axis_angle(glam::DVec3::new(0.3, -0.8, 0.5).normalize(), 2.3),
+        translation: glam::DVec3::new(120.0, -4000.0, 75.0),
+        scale: 1000.0,
+    };
+    for p in &mut target.positions {
+        *p = t.apply(*p);
+    }
+    let source = io::read_mesh(assets().join("ict_face/ict_face_neutral.obj"), &io::Limits::default()).unwrap();
+    let sl = io::read_source_landmarks(assets().join("ict_face/landmarks.json")).unwrap();
+    let input = RegisterInput { source: &source, source_landmarks: &sl, target: &target, target_landmarks: None, names: InputNames::default() };
+    let reg = pipeline::register(&input, &RegisterParams::default(), None).unwrap();
+    let approx: Vec<TargetLandmark> = io::read_target_landmarks(dir.join("landmarks_approx.json"))
+        .unwrap()
+        .into_iter()
+        .map(|mut l| {
+            l.position = t.apply(l.point()).to_array();
+            l
+        })
+        .collect();
+    let iod = iod(&approx);
+    let lm = median(approx.iter().map(|a| reg.target_landmarks.iter().find(|f| f.name == a.name).unwrap().point().distance(a.point()) / iod).collect());
+    eprintln!("Lee turned, ×1000: landmarks median {:.2} % IOD, surface median {:.4} % D", 100.0 * lm, 100.0 * reg.report.surface_error.median);
+    assert!(lm <= 0.06, "landmark median {:.2} % IOD", 100.0 * lm);
+    assert!(reg.report.surface_error.median <= 0.001);
 }

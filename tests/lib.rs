@@ -1,1 +1,68 @@
-//! Shared helpers for the end-to-end tests live in the test files.
+//! Helpers shared by the workspace-level end-to-end tests (golden meshes, texture, animation).
+
+use std::path::{Path, PathBuf};
+
+use fr_core::io;
+use fr_core::pipeline::{self, InputNames, Mode, RegisterInput, RegisterParams, Registration};
+
+/// The bundled assets folder.
+pub fn assets() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets")
+}
+
+/// The bundled ICT source face and its landmark file.
+pub fn source() -> (PathBuf, PathBuf) {
+    (assets().join("ict_face/ict_face_neutral.obj"), assets().join("ict_face/landmarks.json"))
+}
+
+/// A bundled synthetic case.
+pub struct Case {
+    /// `group/case_NNN`.
+    pub name: String,
+    /// Its folder.
+    pub dir: PathBuf,
+    /// A single-view scan (open, jagged border) rather than a whole-surface remesh.
+    pub scan: bool,
+}
+
+/// Every bundled synthetic case, in a fixed order.
+pub fn cases() -> Vec<Case> {
+    let mut v = Vec::new();
+    for group in ["ict_remesh_clean", "ict_remesh_fullrot_expr", "ict_scan_expr"] {
+        let g = assets().join("cases").join(group);
+        let mut dirs: Vec<PathBuf> = std::fs::read_dir(&g).unwrap().filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()).collect();
+        dirs.sort();
+        for d in dirs {
+            v.push(Case { name: format!("{group}/{}", d.file_name().unwrap().to_string_lossy()), dir: d, scan: group.contains("scan") });
+        }
+    }
+    assert_eq!(v.len(), 5, "expected the 5 bundled cases");
+    v
+}
+
+/// Registers `src` onto `tgt` with fr-core's pipeline (default parameters but `mode`).
+pub fn register(src: &Path, src_lm: &Path, tgt: &Path, tgt_lm: Option<&Path>, mode: Mode) -> Registration {
+    let source = io::read_mesh(src, &io::Limits::default()).unwrap();
+    let sl = io::read_source_landmarks(src_lm).unwrap();
+    let target = io::read_mesh(tgt, &io::Limits::default()).unwrap();
+    let tl = tgt_lm.map(|p| io::read_target_landmarks(p).unwrap());
+    let input = RegisterInput {
+        source: &source,
+        source_landmarks: &sl,
+        target: &target,
+        target_landmarks: tl.as_deref(),
+        names: InputNames {
+            source: src.display().to_string(),
+            source_landmarks: src_lm.display().to_string(),
+            target: tgt.display().to_string(),
+            target_landmarks: tgt_lm.map(|p| p.display().to_string()),
+        },
+    };
+    pipeline::register(&input, &RegisterParams { mode, ..Default::default() }, None).unwrap()
+}
+
+/// The (upper) median.
+pub fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}

@@ -11,7 +11,9 @@ use std::time::Instant;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
+mod animate;
 mod register;
+mod texture;
 
 /// fr — face registration: fit a clean, animated source face onto a scanned target.
 #[derive(Parser, Debug)]
@@ -33,6 +35,20 @@ enum Command {
     /// Register the bundled ICT face onto the bundled Lee Perry-Smith scan and print where the
     /// outputs are.
     Demo(DemoArgs),
+    /// Train a marker rig: MVC regions + markers → boundary maps (seed A = U V⁺ and ridge) from
+    /// example frames. Writes RIG.json and RIG.report.json (held-out errors of both methods).
+    TrainMarkers(animate::TrainArgs),
+    /// Animate the rest mesh from marker trajectories (CSV frame,marker,x,y,z) with a trained
+    /// rig: markers → boundary → interior (MVC). Writes a GLB with one morph target per frame.
+    Animate(animate::AnimateArgs),
+    /// Replay the source's animation (GLB morph targets or OBJ frames) on the registered model,
+    /// displacements optionally mapped by the registration's Jacobian. Writes a GLB (+ report).
+    Retarget(animate::RetargetArgs),
+    /// Transfer the scan's texture onto a fitted model: synthesize a texture in the source's UV
+    /// layout (a line along the fitted normal per texel, bilinear sample of the scan's texture,
+    /// seam-aware padding). Writes DIR/texture.png, DIR/texture_coverage.png, a textured
+    /// DIR/registered.obj (+ .mtl) and DIR/registered.glb, and DIR/report.json.
+    Texture(texture::TextureArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -74,6 +90,10 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Register(args) => register::run(&args, started),
         Command::Demo(d) => demo(&d, started),
+        Command::TrainMarkers(a) => animate::train(&a, started),
+        Command::Animate(a) => animate::animate(&a, started),
+        Command::Retarget(a) => animate::retarget(&a, started),
+        Command::Texture(a) => texture::run(&a, started),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -117,6 +137,7 @@ fn demo(d: &DemoArgs, started: Instant) -> Result<()> {
         out: d.out.clone(),
         config: None,
         quiet: false,
+        texture: Default::default(),
     };
     register::run(&args, started)?;
     let out = std::fs::canonicalize(&d.out).unwrap_or_else(|_| d.out.clone());

@@ -69,6 +69,9 @@ pub struct RegisterArgs {
     /// No progress output.
     #[arg(long)]
     pub quiet: bool,
+    /// Texture transfer (--texture and its options).
+    #[command(flatten)]
+    pub texture: crate::texture::TextureOpts,
 }
 
 /// Report written by the CLI: the pipeline's report plus what the CLI did.
@@ -89,6 +92,8 @@ struct CliReport<'a> {
     /// Writing outputs, seconds.
     write_seconds: f64,
     registration: &'a fr_core::pipeline::RegisterReport,
+    /// Texture transfer (`--texture`): hit rates, texels covered, timings; null without --texture.
+    texture: Option<&'a crate::texture::TextureSection>,
 }
 
 #[derive(Serialize)]
@@ -114,7 +119,8 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
     if args.out.exists() && !args.out.is_dir() {
         return Err(usage(format!("--out {}: exists and is not a folder", args.out.display())));
     }
-    for name in OUTPUTS.iter().chain(&["registered.mtl"]) {
+    let texture_outputs: &[&str] = if args.texture.texture { &crate::texture::TEXTURE_OUTPUTS } else { &[] };
+    for name in OUTPUTS.iter().chain(&["registered.mtl"]).chain(texture_outputs) {
         let o = args.out.join(name);
         if let Some(i) = inputs.iter().find(|i| same_file(i, &o)) {
             return Err(usage(format!("--out {}: would overwrite the input {}", args.out.display(), i.display())));
@@ -128,6 +134,39 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
     let source_landmarks = io::read_source_landmarks(&args.src_landmarks)?;
     let target = io::read_mesh(&args.tgt, &limits)?;
     let target_landmarks = args.tgt_landmarks.as_ref().map(io::read_target_landmarks).transpose()?;
+    // With --texture the target's UVs and texture image are checked before any work is done.
+    let texture_params = fr_core::texture::TextureParams {
+        width: args.texture.texture_size,
+        height: args.texture.texture_size,
+        padding: args.texture.texture_padding,
+        ..Default::default()
+    };
+    let prepared = if args.texture.texture {
+        if args.texture.texture_size == 0 || args.texture.texture_size > fr_core::texture::MAX_TEXTURE_SIZE {
+            return Err(usage(format!("--texture-size {}: must be 1..={}", args.texture.texture_size, fr_core::texture::MAX_TEXTURE_SIZE)));
+        }
+        if source.uv.is_none() {
+            return Err(anyhow::Error::new(fr_core::Error::mesh(
+                args.src.display().to_string(),
+                "--texture: the source has no texture coordinates (the texture is made in its UV layout)",
+            )));
+        }
+        if let Some(fr_core::TextureRef::File(p)) = &target.texture {
+            for name in crate::texture::TEXTURE_OUTPUTS.iter().chain(&OUTPUTS) {
+                if same_file(p, &args.out.join(name)) {
+                    return Err(usage(format!("--out {}: would overwrite the input {}", args.out.display(), p.display())));
+                }
+            }
+        }
+        Some(crate::texture::prepare(&target, &args.tgt, args.texture.allow_missing_texture)?)
+    } else {
+        None
+    };
+    // The source's own texture, if it has one, fills what the scan does not cover.
+    let source_texture = match (&prepared, &source.texture) {
+        (Some(crate::texture::Prepared::Ready { .. }), Some(t)) => io::load_texture(t, &limits).ok(),
+        _ => None,
+    };
     let read_seconds = t_read.elapsed().as_secs_f64();
 
     let base: RegisterParams = match &args.config {
@@ -173,8 +212,22 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
     let t_write = Instant::now();
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create the output folder {}", args.out.display()))?;
     let out = |n: &str| args.out.join(n);
-    io::write_obj(out("registered.obj"), &reg.fitted, None)?;
-    io::write_glb(out("registered.glb"), &reg.fitted, &io::GlbOptions::default())?;
+    let mut outputs: Vec<String> = OUTPUTS.iter().map(|s| s.to_string()).collect();
+    let texture_section = match &prepared {
+        Some(crate::texture::Prepared::Ready { image, name }) => {
+            let s = crate::texture::synthesize_and_write(&args.out, &reg.fitted, &target, &args.tgt, image, name, source_texture.as_ref(), &texture_params)?;
+            outputs.extend(crate::texture::TEXTURE_OUTPUTS.iter().map(|s| s.to_string()));
+            Some(s)
+        }
+        other => {
+            io::write_obj(out("registered.obj"), &reg.fitted, None)?;
+            io::write_glb(out("registered.glb"), &reg.fitted, &io::GlbOptions::default())?;
+            match other {
+                Some(crate::texture::Prepared::Skipped(reason)) => Some(crate::texture::skipped(reason.clone(), texture_params.clone(), args.quiet)),
+                _ => None,
+            }
+        }
+    };
     io::write_target_landmarks(out("landmarks_target.json"), &reg.target_landmarks)?;
     let write_seconds = t_write.elapsed().as_secs_f64();
     let report = CliReport {
@@ -187,13 +240,14 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
             src_landmarks: args.src_landmarks.display().to_string(),
             tgt_landmarks: args.tgt_landmarks.as_ref().map(|p| p.display().to_string()),
         },
-        outputs: OUTPUTS.iter().map(|s| s.to_string()).collect(),
+        outputs,
         threads: rayon_threads(),
         total_seconds: started.elapsed().as_secs_f64(),
         read_seconds,
         register_seconds,
         write_seconds,
         registration: &reg.report,
+        texture: texture_section.as_ref(),
     };
     io::write_json(out("report.json"), &report)?;
     if !args.quiet {
@@ -207,6 +261,9 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
             e.count,
             args.out.display()
         );
+        if let Some(t) = &texture_section {
+            crate::texture::summary(t, &args.out);
+        }
     }
     Ok(())
 }

@@ -2,28 +2,11 @@
 //! each bad input must give exit code 2, one line naming the file and the problem, no panic,
 //! and no output folder.
 
+mod common;
+
+use common::*;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
-fn assets() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets")
-}
-
-fn fr(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_fr")).args(args).output().expect("run fr")
-}
-
-/// A fresh, empty scratch folder for one test.
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fr-cli-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+use std::process::Command;
 
 /// Runs `fr register` and checks the bad-input contract; returns stderr.
 fn expect_bad_input(src: &Path, src_lm: &Path, tgt: &Path, tgt_lm: Option<&Path>, out: &Path, must_mention: &[&str]) -> String {
@@ -42,10 +25,6 @@ fn expect_bad_input(src: &Path, src_lm: &Path, tgt: &Path, tgt_lm: Option<&Path>
     assert!(!out.exists() || std::fs::read_dir(out).unwrap().next().is_none(), "nothing may be written to --out on failure");
     eprintln!("{}", err.trim_end());
     err
-}
-
-fn ict() -> (PathBuf, PathBuf) {
-    (assets().join("ict_face/ict_face_neutral.obj"), assets().join("ict_face/landmarks.json"))
 }
 
 fn small_target() -> PathBuf {
@@ -233,19 +212,6 @@ fn outputs_never_overwrite_inputs() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("overwrite"), "{err}");
     assert_eq!(std::fs::read(&copy).unwrap(), before);
-}
-
-/// Runs the Khronos glTF validator on `glb` when it is installed (scripts/test.sh installs it and
-/// sets FR_REQUIRE_GLTF_VALIDATOR=1, which makes its absence a failure).
-fn validate_gltf(glb: &Path) {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/validate_gltf.mjs");
-    let required = std::env::var_os("FR_REQUIRE_GLTF_VALIDATOR").is_some();
-    match Command::new("node").arg(&script).arg(glb).output() {
-        Ok(o) if o.status.code() == Some(2) && !required => eprintln!("glTF validator not installed: {} not validated", glb.display()),
-        Ok(o) => assert!(o.status.success(), "glTF validator: {}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr)),
-        Err(e) if !required => eprintln!("node not found ({e}): {} not validated", glb.display()),
-        Err(e) => panic!("node not found: {e}"),
-    }
 }
 
 #[test]

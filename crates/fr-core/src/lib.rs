@@ -15,7 +15,10 @@
 //! | [`landmarks`] | landmark sets and the regional-ICP landmark search |
 //! | [`tps`] | thin-plate spline φ(r) = r: fit by dense LU, warp, Jacobian |
 //! | [`refine`] | dense non-rigid refinement after the landmark TPS |
+//! | [`texture`] | texture transfer: per-vertex UV transfer and texture map synthesis |
 //! | [`metrics`] | fitting error statistics |
+//! | [`mvc`] | mean value coordinates of region interiors w.r.t. their boundary loops |
+//! | [`animation`] | regions, marker training, markers → boundary → interior, retargeting |
 //! | [`pipeline`] | the stages composed, with documented parameters |
 //!
 //! Conventions: lengths in parameter structs are relative to the target's bounding-box diagonal
@@ -23,6 +26,7 @@
 //! `target_from_source`.
 
 pub mod align;
+pub mod animation;
 pub mod bvh;
 pub mod error;
 pub mod icp;
@@ -30,10 +34,12 @@ pub mod io;
 pub mod landmarks;
 pub mod mesh;
 pub mod metrics;
+pub mod mvc;
 pub mod pipeline;
 pub mod refine;
 pub mod rigid;
 pub mod spatial;
+pub mod texture;
 pub mod tps;
 
 pub use error::{Error, Result};

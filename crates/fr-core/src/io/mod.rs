@@ -4,6 +4,7 @@
 //! | --- | --- | --- |
 //! | meshes | [`read_mesh`]: OBJ (+MTL), PLY (ascii, binary LE/BE), glTF / GLB | [`write_obj`] (+[`write_mtl`]), [`write_glb`] |
 //! | morph targets + animation | [`read_glb_morph_targets`] | [`write_glb`] with [`GlbOptions`] |
+//! | regions, markers, trajectories, OBJ frames | [`read_regions`], [`read_markers`], [`read_marker_csv`], [`read_obj_frames`] | [`write_regions`], [`write_markers`], [`write_marker_csv`] |
 //! | landmarks | [`read_source_landmarks`], [`read_target_landmarks`] | [`write_source_landmarks`], [`write_target_landmarks`] |
 //! | textures | [`load_texture`] | [`save_png`] |
 //! | reports | [`read_json`] | [`write_json`] |
@@ -36,6 +37,7 @@ use serde::de::DeserializeOwned;
 use crate::mesh::{Mesh, TextureRef};
 use crate::{Error, Result};
 
+mod animation;
 mod gltf_read;
 mod gltf_write;
 mod landmarks;
@@ -44,6 +46,7 @@ mod ply;
 #[cfg(test)]
 mod tests;
 
+pub use animation::{Marker, MarkerTrajectories, RegionFile, RegionSpec, check_markers, check_region_file, read_marker_csv, read_markers, read_obj_frames, read_regions, read_texture_png, write_marker_csv, write_markers, write_regions};
 pub use gltf_read::{MorphAnimation, MorphSet, read_glb_morph_targets, read_glb_morph_targets_default};
 pub use gltf_write::{GlbOptions, write_glb};
 pub use landmarks::{read_source_landmarks, read_target_landmarks, write_source_landmarks, write_target_landmarks};

@@ -1,0 +1,302 @@
+//! Animation files: region sets, marker sets, marker trajectories (CSV), folders of OBJ frames,
+//! texture bytes for GLB output.
+//!
+//! Formats:
+//! - regions: `{"regions": [{"name": "forehead", "boundary": [v, …], "interior": [v, …]}, …]}`;
+//!   `boundary` is the ordered loop (last vertex joined to the first), `interior` optional
+//!   (derived from the loop when absent). Checked against a mesh by `animation::RegionSet`.
+//! - markers: `{"markers": [{"name": "brow_l", "vertex": 123}, …]}` (`"landmarks"` is accepted
+//!   as the list's key too, so a source landmark file can serve as a marker set).
+//! - trajectories: CSV `frame,marker,x,y,z`, one line per marker per frame, an optional header
+//!   line; frames are integers, contiguous, each with every marker exactly once.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::path::Path;
+
+use glam::DVec3;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use super::{Limits, display, json_error, read_limited};
+use crate::mesh::{Mesh, TextureRef};
+use crate::{Error, Result};
+
+/// One region as written in a region file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RegionSpec {
+    /// Region name (unique in the file).
+    pub name: String,
+    /// Ordered boundary loop: consecutive vertices (and the last and the first) share a mesh edge.
+    pub boundary: Vec<u32>,
+    /// Interior vertices; `None`: every vertex the loop encloses.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub interior: Option<Vec<u32>>,
+}
+
+/// A region file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RegionFile {
+    /// Free-form description (how the set was made).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub description: Option<String>,
+    /// The regions.
+    pub regions: Vec<RegionSpec>,
+}
+
+/// A marker: a named vertex of the source face.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Marker {
+    /// Name (unique), as used in trajectory CSV files.
+    pub name: String,
+    /// Vertex id (0-based) on the rest mesh.
+    pub vertex: u32,
+}
+
+/// Marker trajectories read from CSV.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct MarkerTrajectories {
+    /// Frame numbers as in the file (contiguous, increasing).
+    pub frames: Vec<i64>,
+    /// Marker names, in order of first appearance.
+    pub markers: Vec<String>,
+    /// `positions[frame][marker]`.
+    pub positions: Vec<Vec<DVec3>>,
+}
+
+fn read_value(path: &Path) -> Result<Value> {
+    let bytes = read_limited(path, Limits::default().max_file_bytes)?;
+    serde_json::from_slice(&bytes).map_err(|e| json_error(path, &e))
+}
+
+/// Reads a region file. Syntax, types, an empty list, empty or duplicate names and loops shorter
+/// than 3 are checked here; everything about the mesh (edges, enclosure, overlaps) by
+/// `animation::RegionSet::new`.
+pub fn read_regions(path: impl AsRef<Path>) -> Result<RegionFile> {
+    let path = path.as_ref();
+    let v = read_value(path)?;
+    let list = v.get("regions").and_then(Value::as_array).ok_or_else(|| Error::parse(path, None, "expected an object with a `regions` array"))?;
+    let mut regions = Vec::with_capacity(list.len());
+    for (i, r) in list.iter().enumerate() {
+        let spec: RegionSpec = serde_json::from_value(r.clone()).map_err(|e| Error::parse(path, Some(format!("regions[{i}]")), e.to_string()))?;
+        regions.push(spec);
+    }
+    let description = v.get("description").and_then(Value::as_str).map(str::to_string);
+    let file = RegionFile { description, regions };
+    check_region_file(&file, &display(path))?;
+    Ok(file)
+}
+
+/// File-level checks of a region set (no mesh needed).
+pub fn check_region_file(file: &RegionFile, what: &str) -> Result<()> {
+    let err = |m: String| Error::InvalidRegions { what: what.to_string(), message: m };
+    if file.regions.is_empty() {
+        return Err(err("the file has no regions".into()));
+    }
+    let mut names = HashSet::new();
+    for (i, r) in file.regions.iter().enumerate() {
+        if r.name.trim().is_empty() {
+            return Err(err(format!("regions[{i}] has an empty name")));
+        }
+        if !names.insert(r.name.as_str()) {
+            return Err(err(format!("two regions are named {:?}", r.name)));
+        }
+        if r.boundary.len() < 3 {
+            return Err(err(format!("region {:?}: the boundary loop has {} vertices, at least 3 are needed", r.name, r.boundary.len())));
+        }
+    }
+    Ok(())
+}
+
+/// Writes a region file (pretty JSON, atomically).
+pub fn write_regions(path: impl AsRef<Path>, file: &RegionFile) -> Result<()> {
+    super::write_json(path, file)
+}
+
+/// Reads a marker set: `{"markers": [{"name", "vertex"}, …]}` (or `"landmarks"`). Checks an
+/// empty list and duplicate names or vertices; the vertex range is checked against the mesh by
+/// [`check_markers`].
+pub fn read_markers(path: impl AsRef<Path>) -> Result<Vec<Marker>> {
+    let path = path.as_ref();
+    let v = read_value(path)?;
+    let list = v
+        .get("markers")
+        .or_else(|| v.get("landmarks"))
+        .and_then(Value::as_array)
+        .ok_or_else(|| Error::parse(path, None, "expected an object with a `markers` array"))?;
+    let mut out = Vec::with_capacity(list.len());
+    for (i, m) in list.iter().enumerate() {
+        let mk: Marker = serde_json::from_value(m.clone()).map_err(|e| Error::parse(path, Some(format!("markers[{i}]")), e.to_string()))?;
+        out.push(mk);
+    }
+    if out.is_empty() {
+        return Err(Error::input(display(path), "the marker list is empty"));
+    }
+    let mut names = HashSet::new();
+    let mut verts = HashSet::new();
+    for m in &out {
+        if !names.insert(m.name.as_str()) {
+            return Err(Error::input(display(path), format!("two markers are named {:?}", m.name)));
+        }
+        if !verts.insert(m.vertex) {
+            return Err(Error::input(display(path), format!("two markers sit on vertex {}", m.vertex)));
+        }
+    }
+    Ok(out)
+}
+
+/// Markers must name vertices of `mesh` ("markers outside the mesh" otherwise).
+pub fn check_markers(markers: &[Marker], mesh: &Mesh, what: &str) -> Result<()> {
+    let n = mesh.positions.len();
+    if let Some(m) = markers.iter().find(|m| m.vertex as usize >= n) {
+        return Err(Error::input(what, format!("marker {:?} is on vertex {}, outside the mesh ({n} vertices)", m.name, m.vertex)));
+    }
+    Ok(())
+}
+
+/// Writes a marker set (pretty JSON, atomically).
+pub fn write_markers(path: impl AsRef<Path>, markers: &[Marker]) -> Result<()> {
+    #[derive(Serialize)]
+    struct F<'a> {
+        markers: &'a [Marker],
+    }
+    super::write_json(path, &F { markers })
+}
+
+/// Reads marker trajectories from CSV (`frame,marker,x,y,z`). Errors name the line: a wrong
+/// field count, an unreadable or non-finite number, a marker twice in a frame, frames that are
+/// not contiguous, a frame lacking a marker that other frames have.
+pub fn read_marker_csv(path: impl AsRef<Path>) -> Result<MarkerTrajectories> {
+    let path = path.as_ref();
+    let bytes = read_limited(path, Limits::default().max_file_bytes)?;
+    let text = std::str::from_utf8(&bytes).map_err(|e| Error::parse(path, Some(format!("byte {}", e.valid_up_to())), "not UTF-8 text"))?;
+    let mut markers: Vec<String> = Vec::new();
+    let mut marker_ix: HashMap<String, usize> = HashMap::new();
+    let mut frames: BTreeMap<i64, (usize, HashMap<usize, DVec3>)> = BTreeMap::new();
+    let mut first = true;
+    for (ln, line) in text.lines().enumerate() {
+        let line_no = ln + 1;
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let at = |m: String| Error::parse(path, Some(format!("line {line_no}")), m);
+        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+        if first {
+            first = false;
+            if fields.first().is_some_and(|f| f.eq_ignore_ascii_case("frame")) {
+                continue;
+            }
+        }
+        if fields.len() != 5 {
+            return Err(at(format!("expected 5 fields `frame,marker,x,y,z`, found {}", fields.len())));
+        }
+        let frame: i64 = fields[0].parse().map_err(|_| at(format!("frame `{}` is not an integer", fields[0])))?;
+        let name = fields[1];
+        if name.is_empty() {
+            return Err(at("empty marker name".into()));
+        }
+        let mut p = [0.0; 3];
+        for c in 0..3 {
+            let f = fields[2 + c];
+            let v: f64 = f.parse().map_err(|_| at(format!("`{f}` is not a number")))?;
+            if !v.is_finite() {
+                return Err(at(format!("marker {name:?} in frame {frame} has a non-finite coordinate `{f}`")));
+            }
+            p[c] = v;
+        }
+        let k = match marker_ix.get(name) {
+            Some(&k) => k,
+            None => {
+                markers.push(name.to_string());
+                marker_ix.insert(name.to_string(), markers.len() - 1);
+                markers.len() - 1
+            }
+        };
+        let entry = frames.entry(frame).or_insert_with(|| (line_no, HashMap::new()));
+        if entry.1.insert(k, DVec3::from_array(p)).is_some() {
+            return Err(at(format!("marker {name:?} appears twice in frame {frame}")));
+        }
+    }
+    if frames.is_empty() {
+        return Err(Error::input(display(path), "no marker positions in the file"));
+    }
+    let mut prev: Option<i64> = None;
+    let mut out = MarkerTrajectories { markers: markers.clone(), ..Default::default() };
+    for (&f, (line_no, map)) in &frames {
+        if let Some(p) = prev {
+            if f != p + 1 {
+                return Err(Error::input(display(path), format!("missing frames: frame {p} is followed by frame {f}")));
+            }
+        }
+        prev = Some(f);
+        if map.len() != markers.len() {
+            let missing: Vec<&str> = (0..markers.len()).filter(|k| !map.contains_key(k)).map(|k| markers[k].as_str()).collect();
+            return Err(Error::parse(
+                path,
+                Some(format!("frame {f}, from line {line_no}")),
+                format!("frame {f} lacks marker(s) {}", missing.join(", ")),
+            ));
+        }
+        out.frames.push(f);
+        out.positions.push((0..markers.len()).map(|k| map[&k]).collect());
+    }
+    Ok(out)
+}
+
+/// Writes marker trajectories as CSV (with a header), atomically.
+pub fn write_marker_csv(path: impl AsRef<Path>, traj: &MarkerTrajectories) -> Result<()> {
+    use std::fmt::Write;
+    let mut s = String::from("frame,marker,x,y,z\n");
+    for (f, row) in traj.frames.iter().zip(&traj.positions) {
+        for (name, p) in traj.markers.iter().zip(row) {
+            let _ = writeln!(s, "{f},{name},{},{},{}", p.x, p.y, p.z);
+        }
+    }
+    super::write_atomic(path, s.as_bytes())
+}
+
+/// Reads every `.obj` file of a folder (sorted by file name: zero-pad frame numbers), each with
+/// [`super::read_mesh`]. Returns (file name, mesh) pairs; an empty folder is an error.
+pub fn read_obj_frames(dir: impl AsRef<Path>, limits: &Limits) -> Result<Vec<(String, Mesh)>> {
+    let dir = dir.as_ref();
+    let rd = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
+    let mut files: Vec<std::path::PathBuf> = rd
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.is_file() && p.extension().is_some_and(|x| x.eq_ignore_ascii_case("obj")))
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(Error::input(display(dir), "the folder holds no .obj frames"));
+    }
+    files
+        .into_iter()
+        .map(|p| {
+            let m = super::read_mesh(&p, limits)?;
+            Ok((p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), m))
+        })
+        .collect()
+}
+
+/// The encoded PNG bytes of a mesh's texture, for [`super::GlbOptions::texture_png`]:
+/// `Ok(None)` when the mesh has no texture or its file is missing (an OBJ whose MTL names a
+/// texture that is not there), an error when the file is there but is not a PNG.
+pub fn read_texture_png(texture: Option<&TextureRef>, limits: &Limits) -> Result<Option<Vec<u8>>> {
+    const MAGIC: &[u8] = b"\x89PNG\r\n\x1a\n";
+    match texture {
+        None => Ok(None),
+        Some(TextureRef::File(p)) => {
+            if !p.is_file() {
+                return Ok(None);
+            }
+            let bytes = read_limited(p, limits.max_file_bytes)?;
+            if !bytes.starts_with(MAGIC) {
+                return Err(Error::parse(p, None, "the texture is not a PNG file"));
+            }
+            Ok(Some(bytes))
+        }
+        Some(TextureRef::Embedded { bytes, .. }) => Ok(bytes.starts_with(MAGIC).then(|| bytes.clone())),
+    }
+}
