@@ -62,6 +62,9 @@ struct DemoArgs {
     /// Pipeline mode.
     #[arg(long, value_enum, default_value_t = register::ModeArg::Refined)]
     mode: register::ModeArg,
+    /// Skip the texture transfer (by default the demo also carries the scan's texture over).
+    #[arg(long)]
+    no_texture: bool,
 }
 
 /// Maps an error to the documented exit code: 2 for bad input, 1 otherwise.
@@ -137,12 +140,16 @@ fn demo(d: &DemoArgs, started: Instant) -> Result<()> {
         out: d.out.clone(),
         config: None,
         quiet: false,
-        texture: Default::default(),
+        texture: texture::TextureOpts { texture: !d.no_texture, ..Default::default() },
     };
     register::run(&args, started)?;
     let out = std::fs::canonicalize(&d.out).unwrap_or_else(|_| d.out.clone());
     println!("demo: ICT face registered onto the Lee Perry-Smith scan");
-    for f in ["registered.obj", "registered.glb", "landmarks_target.json", "report.json"] {
+    let mut files = vec!["registered.obj", "registered.glb", "landmarks_target.json", "report.json"];
+    if !d.no_texture {
+        files.extend(["registered.mtl", "texture.png", "texture_coverage.png"]);
+    }
+    for f in files {
         println!("  {}", out.join(f).display());
     }
     Ok(())
