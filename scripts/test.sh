@@ -1,9 +1,30 @@
 #!/usr/bin/env bash
 # The project's test command: installs what the tests need, then runs every test of the workspace.
+#   - Mesa's software Vulkan (lavapipe), Xvfb and xdotool (Debian packages) for the viewer's
+#     offscreen-render, UI and real-window tests; with them in place those tests must run
+#     (FR_REQUIRE_GPU_TESTS=1), never skip;
 #   - the Khronos glTF validator (npm), so the tests check every GLB fr writes;
 # then `cargo test --workspace`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+
+viewer_pkgs="mesa-vulkan-drivers libvulkan1 libegl1 libegl-mesa0 xvfb xauth libxcursor1 libxi6 libxkbcommon-x11-0 xdotool"
+missing=""
+for p in $viewer_pkgs; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing="$missing $p"
+done
+if [ -n "${missing// /}" ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    apt-get update -q
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends $viewer_pkgs
+  else
+    echo "test.sh: missing packages ($missing) and not root: the viewer's GPU/window tests will be skipped" >&2
+  fi
+fi
+if command -v Xvfb >/dev/null 2>&1 && command -v xdotool >/dev/null 2>&1 && ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1; then
+  export FR_REQUIRE_GPU_TESTS=1
+fi
+
 if command -v npm >/dev/null 2>&1; then
   if [ ! -d .tools/node_modules/gltf-validator ]; then
     mkdir -p .tools

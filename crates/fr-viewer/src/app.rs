@@ -1,0 +1,362 @@
+//! The eframe app: a side panel (open, layers, view, edits, report figures) and the 3-D view in
+//! the central panel, drawn by [`SceneRenderer`] into its own texture and shown as an image.
+
+use std::path::{Path, PathBuf};
+
+use eframe::egui;
+use eframe::egui_wgpu;
+use egui::{Color32, Key, KeyboardShortcut, Modifiers, PointerButton, Rect, Sense, pos2};
+
+use crate::camera::Camera;
+use crate::render::SceneRenderer;
+use crate::scene::{Layer, Scene};
+
+/// GPU pieces the app uses when eframe runs on wgpu.
+struct Gfx {
+    render_state: egui_wgpu::RenderState,
+    renderer: SceneRenderer,
+    texture: Option<(egui::TextureId, (u32, u32))>,
+}
+
+/// The viewer window's state.
+pub struct ViewerApp {
+    /// The open registration, if any.
+    pub scene: Option<Scene>,
+    /// The last error (loading, saving, editing), shown in the window.
+    pub error: Option<String>,
+    /// Last informational message (saved, …).
+    pub status: Option<String>,
+    /// The camera.
+    pub camera: Camera,
+    /// Folder typed in the "Open" field.
+    pub open_text: String,
+    /// Where "Save landmarks" writes.
+    pub save_text: String,
+    /// Landmark being dragged.
+    pub dragging: Option<usize>,
+    /// Where the 3-D view was last laid out (points).
+    pub view_rect: Option<Rect>,
+    printed_layout: Option<String>,
+    gfx: Option<Gfx>,
+}
+
+/// Pixels within which a click grabs a landmark marker.
+const GRAB_RADIUS_PX: f32 = 10.0;
+
+impl ViewerApp {
+    /// The app, opening `dir` if given; the renderer comes from eframe's wgpu state (none: the
+    /// panels still work and the view says why it is empty).
+    pub fn new(cc: &eframe::CreationContext<'_>, dir: Option<PathBuf>) -> ViewerApp {
+        let gfx = cc.wgpu_render_state.as_ref().map(|rs| Gfx { renderer: SceneRenderer::new(&rs.device), render_state: rs.clone(), texture: None });
+        let mut app = ViewerApp {
+            scene: None,
+            error: None,
+            status: None,
+            camera: Camera::default(),
+            open_text: String::new(),
+            save_text: String::new(),
+            dragging: None,
+            view_rect: None,
+            printed_layout: None,
+            gfx,
+        };
+        if let Some(d) = dir {
+            app.open(&d);
+        }
+        app
+    }
+
+    /// Opens a registration folder; on failure the error is shown and the current scene kept.
+    pub fn open(&mut self, dir: &Path) {
+        self.open_text = dir.display().to_string();
+        match Scene::load(dir) {
+            Ok(s) => {
+                self.camera = Camera::default();
+                self.camera.frame(&s.visible_bounds());
+                self.save_text = dir.join("landmarks_corrected.json").display().to_string();
+                self.scene = Some(s);
+                self.error = None;
+                self.status = Some(format!("opened {}", dir.display()));
+                self.dragging = None;
+            }
+            Err(e) => {
+                self.error = Some(e);
+                self.status = None;
+            }
+        }
+    }
+
+    fn side_panel(&mut self, ui: &mut egui::Ui) {
+        ui.heading("fr-viewer");
+        ui.horizontal(|ui| {
+            let l = ui.label("Folder:");
+            ui.text_edit_singleline(&mut self.open_text).labelled_by(l.id);
+        });
+        if ui.button("Open").clicked() {
+            let p = PathBuf::from(self.open_text.trim());
+            self.open(&p);
+        }
+        if let Some(e) = &self.error {
+            ui.colored_label(Color32::from_rgb(255, 90, 80), format!("Error: {e}"));
+        }
+        if let Some(s) = &self.status {
+            ui.weak(s.as_str());
+        }
+        let Some(scene) = self.scene.as_mut() else {
+            ui.label("Open a registration: fr-viewer DIR (the --out folder of fr register).");
+            return;
+        };
+        for w in &scene.warnings {
+            ui.colored_label(Color32::from_rgb(240, 190, 60), format!("Warning: {w}"));
+        }
+        ui.separator();
+        ui.strong("Layers");
+        for layer in Layer::ALL {
+            let lv = scene.view.layer_mut(layer);
+            ui.horizontal(|ui| {
+                ui.checkbox(&mut lv.visible, layer.label());
+                ui.add(egui::Slider::new(&mut lv.opacity, 0.0..=1.0).text("opacity"));
+            });
+        }
+        ui.checkbox(&mut scene.view.wireframe, "Wireframe overlay");
+        ui.checkbox(&mut scene.view.landmarks, "Landmark markers");
+        ui.horizontal(|ui| {
+            if ui.button("Frame all").clicked() {
+                self.camera.frame(&scene.visible_bounds());
+            }
+            if ui.button("Front").clicked() {
+                self.camera.front();
+            }
+            if ui.button("Side").clicked() {
+                self.camera.side();
+            }
+        });
+        ui.separator();
+        ui.strong("Landmark edits");
+        ui.horizontal(|ui| {
+            if ui.add_enabled(scene.can_undo(), egui::Button::new("Undo")).clicked() {
+                scene.undo();
+            }
+            if ui.add_enabled(scene.can_redo(), egui::Button::new("Redo")).clicked() {
+                scene.redo();
+            }
+        });
+        ui.horizontal(|ui| {
+            let l = ui.label("Save to:");
+            ui.text_edit_singleline(&mut self.save_text).labelled_by(l.id);
+        });
+        let save_label = if scene.dirty { "Save landmarks + fitted mesh *" } else { "Save landmarks + fitted mesh" };
+        if ui.button(save_label).on_hover_text("Ctrl+S").clicked() {
+            self.save();
+        }
+        let Some(scene) = self.scene.as_mut() else { return };
+        if let Some(i) = scene.selected
+            && let Some(l) = scene.target_landmarks.get(i)
+        {
+            ui.label(format!("Selected: {} at [{:.4}, {:.4}, {:.4}]", l.name, l.position[0], l.position[1], l.position[2]));
+        }
+        ui.separator();
+        let f = &scene.figures;
+        ui.strong("Report");
+        ui.label(format!("Mode {}, alignment {}", f.mode, f.alignment));
+        let [mean, median, p95, max] = f.surface_error;
+        ui.label(format!("Surface error, % of D (target diagonal D = {:.4}):", f.target_diagonal));
+        ui.label(format!("  mean {:.4}  median {:.4}  p95 {:.4}  max {:.4}", 100.0 * mean, 100.0 * median, 100.0 * p95, 100.0 * max));
+        ui.label(format!("  over {} face-area vertices", f.face_area_vertices));
+        egui::CollapsingHeader::new("Timings").default_open(false).show(ui, |ui| {
+            for (stage, s) in &f.timings {
+                ui.label(format!("{stage}: {s:.3} s"));
+            }
+            ui.label(format!("total: {:.3} s", f.total_seconds));
+        });
+        egui::CollapsingHeader::new(format!("Landmarks ({})", f.landmarks.len())).default_open(true).show(ui, |ui| {
+            egui::ScrollArea::vertical().max_height(260.0).show(ui, |ui| {
+                egui::Grid::new("landmark_table").striped(true).show(ui, |ui| {
+                    ui.strong("name");
+                    ui.strong("residual");
+                    ui.strong("confidence");
+                    ui.end_row();
+                    for (i, l) in f.landmarks.iter().enumerate() {
+                        let sel = scene.selected.is_some_and(|s| scene.target_landmarks.get(s).is_some_and(|t| t.name == l.name));
+                        if ui.selectable_label(sel, format!("{}{}", l.name, if l.given { " (given)" } else { "" })).clicked() {
+                            scene.selected = scene.target_landmarks.iter().position(|t| t.name == l.name).or(Some(i));
+                        }
+                        ui.label(format!("{:.4}", l.residual_abs));
+                        ui.label(format!("{:.3}", l.confidence));
+                        ui.end_row();
+                    }
+                });
+            });
+        });
+    }
+
+    /// Landmark marker nearest to the pixel `p` (view-relative), within the grab radius.
+    fn landmark_at(&self, scene: &Scene, p: egui::Pos2, w: f32, h: f32) -> Option<usize> {
+        let mut best: Option<(usize, f32)> = None;
+        for (i, l) in scene.target_landmarks.iter().enumerate() {
+            if let Some((x, y, _)) = self.camera.project(l.point(), w, h) {
+                let d = (pos2(x, y) - p).length();
+                if d <= GRAB_RADIUS_PX && best.is_none_or(|b| d < b.1) {
+                    best = Some((i, d));
+                }
+            }
+        }
+        best.map(|b| b.0)
+    }
+
+    fn central(&mut self, ui: &mut egui::Ui) {
+        let size = ui.available_size();
+        let (rect, response) = ui.allocate_exact_size(size, Sense::click_and_drag());
+        self.view_rect = Some(rect);
+        let (w, h) = (rect.width().max(1.0), rect.height().max(1.0));
+        let Some(scene) = self.scene.as_ref() else {
+            ui.painter().text(rect.center(), egui::Align2::CENTER_CENTER, "No registration open", egui::FontId::proportional(18.0), Color32::GRAY);
+            return;
+        };
+        // Input: landmark drag (primary, starting on a marker), orbit (primary), pan (secondary
+        // or middle), zoom (scroll).
+        let press = ui.input(|i| i.pointer.press_origin()).map(|p| p - rect.min.to_vec2());
+        if response.drag_started_by(PointerButton::Primary) {
+            self.dragging = if scene.view.landmarks { press.and_then(|p| self.landmark_at(scene, p, w, h)) } else { None };
+            if let (Some(i), Some(s)) = (self.dragging, self.scene.as_mut()) {
+                s.selected = Some(i);
+                s.begin_edit();
+            }
+        }
+        if response.dragged_by(PointerButton::Primary) {
+            match self.dragging {
+                Some(i) => {
+                    if let (Some(p), Some(s)) = (response.interact_pointer_pos(), self.scene.as_mut()) {
+                        let local = p - rect.min;
+                        let (o, d) = self.camera.ray(local.x, local.y, w, h);
+                        if let Some(hit) = s.target_bvh.ray_hit(o, d, 0.0, f64::INFINITY)
+                            && let Err(e) = s.move_landmark(i, &hit)
+                        {
+                            self.error = Some(e);
+                        }
+                    }
+                }
+                None => {
+                    let d = response.drag_delta();
+                    self.camera.orbit(d.x, d.y);
+                }
+            }
+        }
+        if response.drag_stopped() {
+            self.dragging = None;
+        }
+        if response.dragged_by(PointerButton::Secondary) || response.dragged_by(PointerButton::Middle) {
+            let d = response.drag_delta();
+            self.camera.pan(d.x, d.y, h);
+        }
+        if response.clicked()
+            && let (Some(p), Some(s)) = (response.interact_pointer_pos(), self.scene.as_ref())
+        {
+            let sel = self.landmark_at(s, p - rect.min.to_vec2(), w, h);
+            if let Some(s) = self.scene.as_mut() {
+                s.selected = sel;
+            }
+        }
+        if response.hovered() {
+            let scroll = ui.input(|i| i.smooth_scroll_delta.y);
+            if scroll != 0.0 {
+                self.camera.zoom(scroll / 40.0);
+            }
+        }
+        self.print_layout(rect, ui.ctx().pixels_per_point());
+        let Some(scene) = self.scene.as_ref() else { return };
+        let Some(gfx) = self.gfx.as_mut() else {
+            ui.painter().text(rect.center(), egui::Align2::CENTER_CENTER, "No GPU renderer (eframe is not running on wgpu)", egui::FontId::proportional(16.0), Color32::GRAY);
+            return;
+        };
+        let ppp = ui.ctx().pixels_per_point();
+        let (pw, ph) = ((w * ppp).round().max(1.0) as u32, (h * ppp).round().max(1.0) as u32);
+        let rs = &gfx.render_state;
+        gfx.renderer.render(&rs.device, &rs.queue, scene, &self.camera, pw, ph);
+        if let Some(view) = gfx.renderer.color_view() {
+            let size = gfx.renderer.size();
+            let mut egui_renderer = rs.renderer.write();
+            let id = match gfx.texture {
+                Some((id, s)) if s == size => id,
+                Some((id, _)) => {
+                    egui_renderer.update_egui_texture_from_wgpu_texture(&rs.device, view, wgpu::FilterMode::Linear, id);
+                    id
+                }
+                None => egui_renderer.register_native_texture(&rs.device, view, wgpu::FilterMode::Linear),
+            };
+            gfx.texture = Some((id, size));
+            ui.painter().image(id, rect, Rect::from_min_max(pos2(0.0, 0.0), pos2(1.0, 1.0)), Color32::WHITE);
+        }
+        if !gfx.renderer.too_large.is_empty() {
+            let names: Vec<&str> = gfx.renderer.too_large.iter().map(|l| l.label()).collect();
+            ui.painter().text(rect.left_top() + egui::vec2(8.0, 8.0), egui::Align2::LEFT_TOP, format!("Too large for the GPU's buffers, not drawn: {}", names.join(", ")), egui::FontId::proportional(14.0), Color32::from_rgb(255, 90, 80));
+        }
+        // Landmark name on hover.
+        if scene.view.landmarks
+            && let Some(p) = response.hover_pos()
+            && let Some(i) = self.landmark_at(scene, p - rect.min.to_vec2(), w, h)
+            && let Some(l) = scene.target_landmarks.get(i)
+        {
+            ui.painter().text(p + egui::vec2(12.0, -12.0), egui::Align2::LEFT_BOTTOM, &l.name, egui::FontId::proportional(14.0), Color32::YELLOW);
+        }
+    }
+
+    /// Saves the landmarks to the "Save to" path and the re-warped fitted mesh beside it.
+    pub fn save(&mut self) {
+        let Some(scene) = self.scene.as_mut() else { return };
+        let p = PathBuf::from(self.save_text.trim());
+        match scene.save_edits(&p) {
+            Ok(mesh) => {
+                self.status = Some(format!("saved {} and {}", p.display(), mesh.display()));
+                self.error = None;
+            }
+            Err(e) => self.error = Some(e),
+        }
+    }
+
+    /// With `FR_VIEWER_PRINT_LAYOUT` set, prints the view rectangle and the landmarks' window
+    /// positions (points) as one JSON line whenever they change: scripts driving the real window
+    /// (xdotool under Xvfb) read it to know where to press.
+    fn print_layout(&mut self, rect: Rect, ppp: f32) {
+        if std::env::var_os("FR_VIEWER_PRINT_LAYOUT").is_none() {
+            return;
+        }
+        let Some(scene) = self.scene.as_ref() else { return };
+        let (w, h) = (rect.width(), rect.height());
+        let lms: Vec<[f32; 2]> = scene
+            .target_landmarks
+            .iter()
+            .map(|l| self.camera.project(l.point(), w, h).map_or([f32::NAN; 2], |(x, y, _)| [rect.min.x + x, rect.min.y + y]))
+            .collect();
+        let line = serde_json::json!({"view_rect": [rect.min.x, rect.min.y, rect.max.x, rect.max.y], "pixels_per_point": ppp, "landmarks": lms}).to_string();
+        if self.printed_layout.as_deref() != Some(line.as_str()) {
+            println!("{line}");
+            self.printed_layout = Some(line);
+        }
+    }
+
+    fn shortcuts(&mut self, ui: &mut egui::Ui) {
+        if ui.input_mut(|i| i.consume_shortcut(&KeyboardShortcut::new(Modifiers::COMMAND, Key::S))) {
+            self.save();
+        }
+        let redo = ui.input_mut(|i| i.consume_shortcut(&KeyboardShortcut::new(Modifiers::COMMAND | Modifiers::SHIFT, Key::Z)));
+        let undo = ui.input_mut(|i| i.consume_shortcut(&KeyboardShortcut::new(Modifiers::COMMAND, Key::Z)));
+        if let Some(s) = self.scene.as_mut() {
+            if redo {
+                s.redo();
+            } else if undo {
+                s.undo();
+            }
+        }
+    }
+}
+
+impl eframe::App for ViewerApp {
+    fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
+        self.shortcuts(ui);
+        egui::Panel::left("side").default_size(340.0).show(ui, |ui| {
+            egui::ScrollArea::vertical().show(ui, |ui| self.side_panel(ui));
+        });
+        egui::CentralPanel::default().frame(egui::Frame::NONE).show(ui, |ui| self.central(ui));
+    }
+}

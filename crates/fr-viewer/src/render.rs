@@ -1,0 +1,508 @@
+//! Offscreen wgpu renderer: draws a [`Scene`] into its own colour + depth texture.
+//!
+//! Usable headless ([`Gpu::headless`], [`SceneRenderer::render_to_image`]) and inside egui: the
+//! app renders into [`SceneRenderer::color_view`] and shows it with
+//! `egui_wgpu::Renderer::register_native_texture` (egui's own render pass has no depth
+//! attachment, so the 3-D view cannot be drawn there directly).
+//!
+//! Drawing: smooth-shaded meshes (two-sided headlight, per-vertex normals) with depth; opaque
+//! layers first, then translucent ones without depth writes; an optional wireframe overlay
+//! (line list, pulled slightly towards the camera); landmark markers as small octahedra
+//! (target landmarks red, the fitted mesh's landmark vertices blue, the selected one yellow).
+
+use std::collections::HashMap;
+
+use bytemuck::{Pod, Zeroable};
+use glam::{DVec3, Mat4, Vec3};
+use wgpu::util::DeviceExt;
+
+use crate::camera::Camera;
+use crate::scene::{Layer, Scene};
+
+/// Colour format of the offscreen target (egui's own textures use the same).
+pub const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
+/// Depth format.
+pub const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
+/// Background colour (linear).
+pub const BACKGROUND: wgpu::Color = wgpu::Color { r: 0.02, g: 0.025, b: 0.035, a: 1.0 };
+
+/// A device and queue with what adapter they run on.
+pub struct Gpu {
+    /// Device.
+    pub device: wgpu::Device,
+    /// Queue.
+    pub queue: wgpu::Queue,
+    /// The adapter (name, backend, device type).
+    pub info: wgpu::AdapterInfo,
+}
+
+impl Gpu {
+    /// A device with no window: backends from `WGPU_BACKEND` (default: all). Err when no adapter
+    /// exists (e.g. no Mesa Vulkan driver installed).
+    pub fn headless() -> Result<Gpu, String> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+            apply_limit_buckets: false,
+        }))
+        .map_err(|e| format!("no graphics adapter: {e}"))?;
+        let info = adapter.get_info();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("fr-viewer headless"),
+            required_limits: wgpu::Limits::downlevel_defaults().using_resolution(adapter.limits()),
+            ..Default::default()
+        }))
+        .map_err(|e| format!("cannot open the graphics device {}: {e}", info.name))?;
+        Ok(Gpu { device, queue, info })
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Vertex {
+    pos: [f32; 3],
+    normal: [f32; 3],
+    color: [f32; 4],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Uniforms {
+    view_proj: [[f32; 4]; 4],
+    color: [f32; 4],
+    light: [f32; 4],
+    /// Eye position (xyz).
+    eye: [f32; 4],
+    /// x: pull towards the eye (world units), y: 1 = shaded, 0 = flat colour.
+    params: [f32; 4],
+}
+
+const SHADER: &str = r#"
+struct U { view_proj: mat4x4<f32>, color: vec4<f32>, light: vec4<f32>, eye: vec4<f32>, params: vec4<f32> };
+@group(0) @binding(0) var<uniform> u: U;
+struct VIn { @location(0) pos: vec3<f32>, @location(1) normal: vec3<f32>, @location(2) color: vec4<f32> };
+struct VOut { @builtin(position) clip: vec4<f32>, @location(0) normal: vec3<f32>, @location(1) color: vec4<f32> };
+@vertex fn vs(v: VIn) -> VOut {
+    var o: VOut;
+    var p = v.pos;
+    let to_eye = u.eye.xyz - p;
+    if (u.params.x > 0.0 && dot(to_eye, to_eye) > 0.0) { p = p + normalize(to_eye) * u.params.x; }
+    o.clip = u.view_proj * vec4<f32>(p, 1.0);
+    o.normal = v.normal;
+    o.color = v.color * u.color;
+    return o;
+}
+@fragment fn fs(i: VOut, @builtin(front_facing) ff: bool) -> @location(0) vec4<f32> {
+    if (u.params.y < 0.5) { return i.color; }
+    let l = normalize(u.light.xyz);
+    var n = l;
+    if (dot(i.normal, i.normal) > 1e-12) { n = normalize(i.normal); }
+    if (!ff) { n = -n; }
+    let diff = max(dot(n, l), 0.0);
+    let h = normalize(l + l);
+    let spec = pow(max(dot(n, h), 0.0), 40.0) * 0.15;
+    return vec4<f32>(i.color.rgb * (0.22 + 0.78 * diff) + vec3<f32>(spec), i.color.a);
+}
+"#;
+
+/// Pull towards the eye per layer, as a fraction of the framed scene's diagonal: the fitted mesh
+/// lies *on* the scan after refinement, so it is drawn 0.1 % of the diagonal nearer the camera
+/// to win the depth test where the two coincide instead of z-fighting (where the scan still
+/// shows through, the fit lies more than that behind it).
+fn layer_pull(layer: Layer) -> f32 {
+    match layer {
+        Layer::Fitted => 1e-3,
+        _ => 0.0,
+    }
+}
+
+/// Pull of the wireframe overlay, same units.
+const WIRE_PULL: f32 = 2e-3;
+
+/// (geometry version, landmark positions, selection, camera origin) of an upload.
+type UploadKey = (u64, Vec<[f64; 3]>, Option<usize>, DVec3);
+
+/// A mesh on the GPU.
+struct GpuMesh {
+    vertices: wgpu::Buffer,
+    triangles: wgpu::Buffer,
+    /// Indices (3 per triangle).
+    triangle_count: u32,
+    edges: wgpu::Buffer,
+    edge_count: u32,
+}
+
+/// One draw's uniforms.
+struct Slot {
+    buffer: wgpu::Buffer,
+    bind: wgpu::BindGroup,
+}
+
+/// Renders a scene offscreen.
+pub struct SceneRenderer {
+    opaque: wgpu::RenderPipeline,
+    translucent: wgpu::RenderPipeline,
+    lines: wgpu::RenderPipeline,
+    layout: wgpu::BindGroupLayout,
+    slots: Vec<Slot>,
+    meshes: HashMap<Layer, GpuMesh>,
+    markers: Option<GpuMesh>,
+    /// What was last uploaded; `None`: nothing yet.
+    uploaded: Option<UploadKey>,
+    color: Option<(wgpu::Texture, wgpu::TextureView, wgpu::Texture, wgpu::TextureView)>,
+    size: (u32, u32),
+    /// Layers too large for the device's buffers (not drawn).
+    pub too_large: Vec<Layer>,
+}
+
+fn layer_vertices(mesh: &fr_core::Mesh, origin: DVec3) -> Vec<Vertex> {
+    let normals = mesh.vertex_normals();
+    mesh.positions
+        .iter()
+        .zip(&normals)
+        .map(|(p, n)| Vertex { pos: (*p - origin).as_vec3().to_array(), normal: n.as_vec3().to_array(), color: [1.0; 4] })
+        .collect()
+}
+
+fn mesh_edges(triangles: &[[u32; 3]]) -> Vec<u32> {
+    let mut e: Vec<(u32, u32)> = triangles.iter().flat_map(|t| (0..3).map(move |k| (t[k].min(t[(k + 1) % 3]), t[k].max(t[(k + 1) % 3])))).collect();
+    e.sort_unstable();
+    e.dedup();
+    e.into_iter().flat_map(|(a, b)| [a, b]).collect()
+}
+
+/// Octahedron marker vertices (flat-shaded: 8 faces × 3 corners) around `c`.
+fn push_marker(out: &mut Vec<Vertex>, idx: &mut Vec<u32>, c: Vec3, r: f32, color: [f32; 4]) {
+    let axes = [Vec3::X, Vec3::NEG_X, Vec3::Y, Vec3::NEG_Y, Vec3::Z, Vec3::NEG_Z];
+    for &sx in &[0usize, 1] {
+        for &sy in &[2usize, 3] {
+            for &sz in &[4usize, 5] {
+                let (a, b, cc) = (axes[sx], axes[sy], axes[sz]);
+                // Counter-clockwise from outside.
+                let (a, b) = if a.cross(b).dot(cc) > 0.0 { (a, b) } else { (b, a) };
+                let n = (a + b + cc).normalize();
+                let base = out.len() as u32;
+                for p in [a, b, cc] {
+                    out.push(Vertex { pos: (c + p * r).to_array(), normal: n.to_array(), color });
+                }
+                idx.extend([base, base + 1, base + 2]);
+            }
+        }
+    }
+}
+
+/// The mesh's buffers, or `None` when one would exceed the device's buffer size limit (a huge
+/// scan: the layer is then not drawn rather than failing wgpu validation).
+fn upload(device: &wgpu::Device, vertices: &[Vertex], triangles: &[u32], edges: &[u32]) -> Option<GpuMesh> {
+    let max = device.limits().max_buffer_size;
+    let largest = (std::mem::size_of_val(vertices)).max(std::mem::size_of_val(triangles)).max(std::mem::size_of_val(edges)) as u64;
+    if largest > max {
+        return None;
+    }
+    let buf = |label: &str, contents: &[u8], usage| device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents, usage });
+    // Empty buffers are not allowed to be bound with a size; keep at least one element.
+    let nonempty = |v: &[u32]| if v.is_empty() { vec![0u32; 2] } else { v.to_vec() };
+    Some(GpuMesh {
+        vertices: buf("vertices", bytemuck::cast_slice(vertices), wgpu::BufferUsages::VERTEX | wgpu::BufferUsages::COPY_DST),
+        triangles: buf("triangles", bytemuck::cast_slice(&nonempty(triangles)), wgpu::BufferUsages::INDEX),
+        triangle_count: triangles.len() as u32,
+        edges: buf("edges", bytemuck::cast_slice(&nonempty(edges)), wgpu::BufferUsages::INDEX),
+        edge_count: edges.len() as u32,
+    })
+}
+
+impl SceneRenderer {
+    /// Creates the pipelines (no scene uploaded yet).
+    pub fn new(device: &wgpu::Device) -> SceneRenderer {
+        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some("fr-viewer mesh shader"), source: wgpu::ShaderSource::Wgsl(SHADER.into()) });
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("uniforms"),
+            entries: &[wgpu::BindGroupLayoutEntry {
+                binding: 0,
+                visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
+                ty: wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Uniform, has_dynamic_offset: false, min_binding_size: None },
+                count: None,
+            }],
+        });
+        let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor { label: Some("mesh"), bind_group_layouts: &[Some(&layout)], immediate_size: 0 });
+        let attrs = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x4];
+        let make = |topology, depth_write: bool, label: &str| {
+            device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+                label: Some(label),
+                layout: Some(&pl),
+                vertex: wgpu::VertexState {
+                    module: &shader,
+                    entry_point: Some("vs"),
+                    compilation_options: Default::default(),
+                    buffers: &[Some(wgpu::VertexBufferLayout { array_stride: std::mem::size_of::<Vertex>() as u64, step_mode: wgpu::VertexStepMode::Vertex, attributes: &attrs })],
+                },
+                primitive: wgpu::PrimitiveState { topology, cull_mode: None, ..Default::default() },
+                depth_stencil: Some(wgpu::DepthStencilState {
+                    format: DEPTH_FORMAT,
+                    depth_write_enabled: Some(depth_write),
+                    depth_compare: Some(wgpu::CompareFunction::LessEqual),
+                    stencil: Default::default(),
+                    bias: Default::default(),
+                }),
+                multisample: Default::default(),
+                fragment: Some(wgpu::FragmentState {
+                    module: &shader,
+                    entry_point: Some("fs"),
+                    compilation_options: Default::default(),
+                    targets: &[Some(wgpu::ColorTargetState { format: COLOR_FORMAT, blend: Some(wgpu::BlendState::ALPHA_BLENDING), write_mask: wgpu::ColorWrites::ALL })],
+                }),
+                multiview_mask: None,
+                cache: None,
+            })
+        };
+        SceneRenderer {
+            opaque: make(wgpu::PrimitiveTopology::TriangleList, true, "opaque"),
+            translucent: make(wgpu::PrimitiveTopology::TriangleList, false, "translucent"),
+            lines: make(wgpu::PrimitiveTopology::LineList, false, "wireframe"),
+            layout,
+            slots: Vec::new(),
+            meshes: HashMap::new(),
+            markers: None,
+            uploaded: None,
+            color: None,
+            size: (0, 0),
+            too_large: Vec::new(),
+        }
+    }
+
+    /// Uploads what changed in the scene since the last call: every mesh when the camera origin
+    /// changed (or on the first call); only the fitted mesh's vertices when the geometry version
+    /// did (a landmark drag); the markers when the landmarks or the selection did.
+    pub fn sync(&mut self, device: &wgpu::Device, queue: &wgpu::Queue, scene: &Scene, camera: &Camera) {
+        let lms: Vec<[f64; 3]> = scene.target_landmarks.iter().map(|l| l.position).collect();
+        let key = (scene.geometry_version, lms, scene.selected, camera.origin);
+        if self.uploaded.as_ref() == Some(&key) {
+            return;
+        }
+        let origin = camera.origin;
+        let all = self.uploaded.as_ref().is_none_or(|u| u.3 != key.3);
+        if all {
+            self.meshes.clear();
+            self.too_large.clear();
+            for layer in Layer::ALL {
+                let m = scene.mesh(layer);
+                let tris: Vec<u32> = m.triangles.iter().flatten().copied().collect();
+                let edges = mesh_edges(&m.triangles);
+                match upload(device, &layer_vertices(m, origin), &tris, &edges) {
+                    Some(g) => {
+                        self.meshes.insert(layer, g);
+                    }
+                    None => self.too_large.push(layer),
+                }
+            }
+        } else if self.uploaded.as_ref().is_some_and(|u| u.0 != key.0)
+            && let Some(gm) = self.meshes.get(&Layer::Fitted)
+        {
+            // Same topology: rewrite the vertex buffer in place.
+            queue.write_buffer(&gm.vertices, 0, bytemuck::cast_slice(&layer_vertices(&scene.fitted, origin)));
+        }
+        let r = (scene.fitted.bounds().diagonal() * 0.006) as f32;
+        let (mut v, mut idx) = (Vec::new(), Vec::new());
+        for (i, l) in scene.target_landmarks.iter().enumerate() {
+            let color = if scene.selected == Some(i) { [1.0, 0.9, 0.1, 1.0] } else { [0.9, 0.15, 0.1, 1.0] };
+            push_marker(&mut v, &mut idx, (l.point() - origin).as_vec3(), r, color);
+        }
+        for p in scene.fitted_landmark_points() {
+            push_marker(&mut v, &mut idx, (p - origin).as_vec3(), r * 0.7, [0.15, 0.35, 0.95, 1.0]);
+        }
+        self.markers = if v.is_empty() { None } else { upload(device, &v, &idx, &[]) };
+        self.uploaded = Some(key);
+    }
+
+    fn ensure_target(&mut self, device: &wgpu::Device, w: u32, h: u32) {
+        if self.color.is_some() && self.size == (w, h) {
+            return;
+        }
+        let tex = |format, usage, label| {
+            device.create_texture(&wgpu::TextureDescriptor {
+                label: Some(label),
+                size: wgpu::Extent3d { width: w, height: h, depth_or_array_layers: 1 },
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D2,
+                format,
+                usage,
+                view_formats: &[],
+            })
+        };
+        let c = tex(COLOR_FORMAT, wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_SRC, "fr-viewer colour");
+        let d = tex(DEPTH_FORMAT, wgpu::TextureUsages::RENDER_ATTACHMENT, "fr-viewer depth");
+        let cv = c.create_view(&Default::default());
+        let dv = d.create_view(&Default::default());
+        self.color = Some((c, cv, d, dv));
+        self.size = (w, h);
+    }
+
+    /// The colour texture's view (after a [`SceneRenderer::render`]).
+    pub fn color_view(&self) -> Option<&wgpu::TextureView> {
+        self.color.as_ref().map(|c| &c.1)
+    }
+
+    /// Size of the colour texture.
+    pub fn size(&self) -> (u32, u32) {
+        self.size
+    }
+
+    fn slot(&mut self, device: &wgpu::Device, i: usize) -> &Slot {
+        while self.slots.len() <= i {
+            let buffer = device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("uniforms"),
+                size: std::mem::size_of::<Uniforms>() as u64,
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            let bind = device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("uniforms"),
+                layout: &self.layout,
+                entries: &[wgpu::BindGroupEntry { binding: 0, resource: buffer.as_entire_binding() }],
+            });
+            self.slots.push(Slot { buffer, bind });
+        }
+        &self.slots[i]
+    }
+
+    /// Renders the scene into the offscreen texture (`w × h` pixels, at least 1 × 1) and submits.
+    pub fn render(&mut self, device: &wgpu::Device, queue: &wgpu::Queue, scene: &Scene, camera: &Camera, w: u32, h: u32) {
+        let max = device.limits().max_texture_dimension_2d.max(1);
+        let (w, h) = (w.clamp(1, max), h.clamp(1, max));
+        self.sync(device, queue, scene, camera);
+        self.ensure_target(device, w, h);
+        let view_proj: Mat4 = camera.view_proj(w as f32 / h as f32);
+        let (right, up) = camera.axes();
+        let light = (camera.back() + 0.35 * up - 0.25 * right).normalize();
+        let diag = 2.0 * camera.radius;
+        let eye = camera.eye();
+        let uni = |color: [f32; 4], pull: f32, shaded: bool| Uniforms {
+            view_proj: view_proj.to_cols_array_2d(),
+            color,
+            light: light.extend(0.0).to_array(),
+            eye: eye.extend(1.0).to_array(),
+            params: [pull * diag, if shaded { 1.0 } else { 0.0 }, 0.0, 0.0],
+        };
+        // Draw list: (mesh, pipeline, index kind, uniforms).
+        enum What {
+            Layer(Layer),
+            Markers,
+        }
+        #[derive(Clone, Copy)]
+        enum Pipe {
+            Opaque,
+            Translucent,
+            Lines,
+        }
+        let mut draws: Vec<(What, Pipe, Uniforms)> = Vec::new();
+        let visible: Vec<Layer> = Layer::ALL.into_iter().filter(|&l| scene.view.layer(l).visible && scene.view.layer(l).opacity > 0.0).collect();
+        for &l in &visible {
+            let lv = scene.view.layer(l);
+            if lv.opacity >= 1.0 {
+                let c = l.color();
+                draws.push((What::Layer(l), Pipe::Opaque, uni([c[0], c[1], c[2], 1.0], layer_pull(l), true)));
+            }
+        }
+        if scene.view.landmarks && self.markers.is_some() {
+            draws.push((What::Markers, Pipe::Opaque, uni([1.0; 4], 0.0, true)));
+        }
+        if scene.view.wireframe {
+            for &l in &visible {
+                let a = scene.view.layer(l).opacity.clamp(0.0, 1.0);
+                draws.push((What::Layer(l), Pipe::Lines, uni([0.05, 0.05, 0.06, 0.6 * a], WIRE_PULL + layer_pull(l), false)));
+            }
+        }
+        for &l in &visible {
+            let lv = scene.view.layer(l);
+            if lv.opacity < 1.0 {
+                let c = l.color();
+                draws.push((What::Layer(l), Pipe::Translucent, uni([c[0], c[1], c[2], lv.opacity], layer_pull(l), true)));
+            }
+        }
+        for (i, d) in draws.iter().enumerate() {
+            let s = self.slot(device, i);
+            queue.write_buffer(&s.buffer, 0, bytemuck::bytes_of(&d.2));
+        }
+        let Some((_, cv, _, dv)) = &self.color else { return };
+        let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("fr-viewer scene") });
+        {
+            let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("scene"),
+                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                    view: cv,
+                    depth_slice: None,
+                    resolve_target: None,
+                    ops: wgpu::Operations { load: wgpu::LoadOp::Clear(BACKGROUND), store: wgpu::StoreOp::Store },
+                })],
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                    view: dv,
+                    depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(1.0), store: wgpu::StoreOp::Store }),
+                    stencil_ops: None,
+                }),
+                ..Default::default()
+            });
+            for (i, (what, pipe, _)) in draws.iter().enumerate() {
+                let mesh = match what {
+                    What::Layer(l) => self.meshes.get(l),
+                    What::Markers => self.markers.as_ref(),
+                };
+                let Some(m) = mesh else { continue };
+                let (pipeline, lines) = match pipe {
+                    Pipe::Opaque => (&self.opaque, false),
+                    Pipe::Translucent => (&self.translucent, false),
+                    Pipe::Lines => (&self.lines, true),
+                };
+                let (buf, count) = if lines { (&m.edges, m.edge_count) } else { (&m.triangles, m.triangle_count) };
+                if count == 0 {
+                    continue;
+                }
+                pass.set_pipeline(pipeline);
+                pass.set_bind_group(0, &self.slots[i].bind, &[]);
+                pass.set_vertex_buffer(0, m.vertices.slice(..));
+                pass.set_index_buffer(buf.slice(..), wgpu::IndexFormat::Uint32);
+                pass.draw_indexed(0..count, 0, 0..1);
+            }
+        }
+        queue.submit([enc.finish()]);
+    }
+
+    /// Renders and reads the image back (blocking): for tests and screenshots.
+    pub fn render_to_image(&mut self, gpu: &Gpu, scene: &Scene, camera: &Camera, w: u32, h: u32) -> Result<image::RgbaImage, String> {
+        self.render(&gpu.device, &gpu.queue, scene, camera, w, h);
+        let (w, h) = self.size;
+        let Some((tex, ..)) = &self.color else { return Err("nothing rendered".into()) };
+        let row = (w * 4).div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT) * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
+        let buf = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: row as u64 * h as u64,
+            usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
+            mapped_at_creation: false,
+        });
+        let mut enc = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
+        enc.copy_texture_to_buffer(
+            wgpu::TexelCopyTextureInfo { texture: tex, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
+            wgpu::TexelCopyBufferInfo { buffer: &buf, layout: wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(row), rows_per_image: Some(h) } },
+            wgpu::Extent3d { width: w, height: h, depth_or_array_layers: 1 },
+        );
+        gpu.queue.submit([enc.finish()]);
+        let slice = buf.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        gpu.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| format!("GPU poll failed: {e}"))?;
+        rx.recv().map_err(|e| format!("readback lost: {e}"))?.map_err(|e| format!("readback failed: {e}"))?;
+        let data = slice.get_mapped_range().map_err(|e| format!("cannot map the readback buffer: {e}"))?;
+        let mut img = image::RgbaImage::new(w, h);
+        for y in 0..h as usize {
+            let src = &data[y * row as usize..y * row as usize + w as usize * 4];
+            img.as_mut()[y * w as usize * 4..(y + 1) * w as usize * 4].copy_from_slice(src);
+        }
+        drop(data);
+        buf.unmap();
+        Ok(img)
+    }
+}

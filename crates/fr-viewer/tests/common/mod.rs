@@ -1,0 +1,109 @@
+//! Test fixtures: a small hand-made registration folder (deterministic, independent of the
+//! pipeline's evolution) and a real one made by fr-core's pipeline on the bundled ICT case.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use fr_core::Mesh;
+use fr_core::landmarks::{SourceLandmark, TargetLandmark};
+use fr_core::tps::Tps;
+use glam::DVec3;
+
+/// A fresh, empty folder under cargo's per-target temp dir.
+pub fn fresh_dir(name: &str) -> PathBuf {
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("fr-viewer-{name}"));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Height field over `[-1, 1]²` on an `n × n` grid, triangles counter-clockwise seen from +z.
+fn grid(n: usize, f: impl Fn(f64, f64) -> DVec3) -> Mesh {
+    let mut p = Vec::new();
+    for j in 0..n {
+        for i in 0..n {
+            let (x, y) = (-1.0 + 2.0 * i as f64 / (n - 1) as f64, -1.0 + 2.0 * j as f64 / (n - 1) as f64);
+            p.push(f(x, y));
+        }
+    }
+    let mut t = Vec::new();
+    for j in 0..n - 1 {
+        for i in 0..n - 1 {
+            let a = (j * n + i) as u32;
+            let (b, c, d) = (a + 1, a + n as u32, a + n as u32 + 1);
+            t.push([a, b, d]);
+            t.push([a, d, c]);
+        }
+    }
+    Mesh::new(p, t)
+}
+
+/// A face-like bump: a dome with a nose.
+fn face(x: f64, y: f64) -> f64 {
+    0.6 * (-(x * x + y * y) * 1.5).exp() + 0.25 * (-(x * x * 10.0 + (y + 0.1) * (y + 0.1) * 3.0)).exp()
+}
+
+/// The scan: scaled ×1.2, moved, with a wider nose and a brow.
+fn scan(x: f64, y: f64) -> DVec3 {
+    let z = 0.62 * (-(x * x + y * y) * 1.4).exp() + 0.3 * (-(x * x * 7.0 + (y + 0.1) * (y + 0.1) * 3.0)).exp() + 0.08 * (-((y - 0.45) * (y - 0.45) * 30.0)).exp();
+    DVec3::new(1.2 * x + 5.0, 1.2 * y - 2.0, 1.2 * z + 1.0)
+}
+
+/// Grid parameters of the landmarks (on both grids).
+const LANDMARKS: [(f64, f64); 8] = [(0.0, 0.0), (0.0, -0.5), (-0.5, 0.25), (0.5, 0.25), (-0.5, -0.5), (0.5, -0.5), (0.0, 0.5), (-0.75, 0.0)];
+
+/// Writes the hand-made registration into `dir`: source.obj, source_landmarks.json, target.obj,
+/// registered.obj (the landmark TPS of the source), landmarks_target.json, report.json.
+pub fn write_small_registration(dir: &Path) {
+    let n = 33;
+    let source = grid(n, |x, y| DVec3::new(x, y, face(x, y)));
+    let target = grid(49, scan);
+    let vid = |(x, y): (f64, f64)| -> u32 {
+        let i = ((x + 1.0) / 2.0 * (n - 1) as f64).round() as usize;
+        let j = ((y + 1.0) / 2.0 * (n - 1) as f64).round() as usize;
+        (j * n + i) as u32
+    };
+    let sl: Vec<SourceLandmark> = LANDMARKS.iter().enumerate().map(|(k, &g)| SourceLandmark { name: format!("lm_{k}"), vertex: vid(g) }).collect();
+    let bvh = fr_core::bvh::Bvh::from_mesh(&target);
+    let tl: Vec<TargetLandmark> = sl
+        .iter()
+        .map(|l| {
+            let p = source.positions[l.vertex as usize];
+            let h = bvh.closest_point(scan(p.x, p.y), f64::INFINITY).unwrap();
+            TargetLandmark { name: l.name.clone(), position: h.point.to_array(), triangle: Some(h.triangle), barycentric: Some(h.barycentric.to_array()) }
+        })
+        .collect();
+    let src_pts: Vec<DVec3> = sl.iter().map(|l| source.positions[l.vertex as usize]).collect();
+    let dst: Vec<DVec3> = tl.iter().map(|l| l.point()).collect();
+    let tps = Tps::fit(&src_pts, &dst, 0.0).unwrap();
+    let fitted = source.with_positions(tps.warp(&source.positions));
+    fr_core::io::write_obj(dir.join("source.obj"), &source, None).unwrap();
+    fr_core::io::write_obj(dir.join("target.obj"), &target, None).unwrap();
+    fr_core::io::write_obj(dir.join("registered.obj"), &fitted, None).unwrap();
+    fr_core::io::write_source_landmarks(dir.join("source_landmarks.json"), &sl).unwrap();
+    fr_core::io::write_target_landmarks(dir.join("landmarks_target.json"), &tl).unwrap();
+    let lms: Vec<serde_json::Value> = tl
+        .iter()
+        .enumerate()
+        .map(|(k, l)| serde_json::json!({"name": l.name, "residual_abs": 0.001 * k as f64, "confidence": 0.9, "given": k == 0}))
+        .collect();
+    let report = serde_json::json!({
+        "tool": "fr", "command": "register", "total_seconds": 0.25,
+        "inputs": {"src": "source.obj", "tgt": "target.obj", "src_landmarks": "source_landmarks.json", "tgt_landmarks": null},
+        "registration": {
+            "inputs": {"source": "source.obj", "target": "target.obj", "source_landmarks": "source_landmarks.json", "target_landmarks": null},
+            "params": {"mode": "seed"},
+            "target_diagonal": target.bounds().diagonal(),
+            "alignment": {"method": "hand-made"},
+            "surface_error": {"mean": 0.001, "median": 0.0005, "p95": 0.004, "max": 0.01, "count": 900},
+            "landmarks": lms,
+            "timings": [{"stage": "tps", "seconds": 0.01}]
+        }
+    });
+    fr_core::io::write_json(dir.join("report.json"), &report).unwrap();
+}
+
+/// The workspace's assets folder.
+pub fn assets() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets")
+}

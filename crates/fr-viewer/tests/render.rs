@@ -1,0 +1,150 @@
+//! Offscreen render of the small registration, compared with a committed reference PNG.
+//!
+//! Runs on any wgpu adapter (CI: Mesa's lavapipe). Without an adapter the test is skipped with a
+//! message, unless `FR_REQUIRE_GPU_TESTS` is set (then it fails). `FR_UPDATE_REFERENCE=1`
+//! rewrites the reference.
+//!
+//! Tolerance: a pixel differs when a channel differs by more than 8/255; at most 0.5 % of the
+//! pixels (384 of 76 800) may differ, and the mean absolute channel difference must stay below
+//! 1/255. Why: rasterisers (lavapipe Vulkan, llvmpipe GL, real GPUs) agree inside triangles but
+//! may flip pixels on silhouettes, the translucent layer's intersection curve and marker edges,
+//! and float precision moves shading by a level or two. Measured here: Vulkan vs GL on llvmpipe,
+//! 0–1 of 76 800 pixels (mean 0.0002/255). The reference has no wireframe: line rasterisation
+//! differs between backends (~1 900 pixels Vulkan vs GL); the overlay is checked by
+//! `toggles_and_views_change_the_image` instead. A real regression is far above the bound: hiding
+//! the fitted layer alone changes more than 384 pixels (asserted below).
+
+mod common;
+
+use std::path::Path;
+
+use fr_viewer::Scene;
+use fr_viewer::camera::Camera;
+use fr_viewer::render::{Gpu, SceneRenderer};
+use fr_viewer::scene::Layer;
+
+const W: u32 = 320;
+const H: u32 = 240;
+
+fn gpu_or_skip() -> Option<Gpu> {
+    match Gpu::headless() {
+        Ok(g) => {
+            eprintln!("rendering on {} ({:?}, {:?})", g.info.name, g.info.backend, g.info.device_type);
+            Some(g)
+        }
+        Err(e) if std::env::var_os("FR_REQUIRE_GPU_TESTS").is_none() => {
+            eprintln!("SKIPPED: {e}; install mesa-vulkan-drivers (lavapipe) or set FR_REQUIRE_GPU_TESTS=1 to make this a failure");
+            None
+        }
+        Err(e) => panic!("FR_REQUIRE_GPU_TESTS is set but there is no adapter: {e}"),
+    }
+}
+
+/// (differing pixels, mean absolute channel difference).
+fn compare(a: &image::RgbaImage, b: &image::RgbaImage) -> (usize, f64) {
+    assert_eq!(a.dimensions(), b.dimensions());
+    let mut n = 0;
+    let mut sum = 0u64;
+    for (p, q) in a.pixels().zip(b.pixels()) {
+        let d = (0..4).map(|c| (p[c] as i32 - q[c] as i32).unsigned_abs()).max().unwrap_or(0);
+        sum += (0..3).map(|c| (p[c] as i32 - q[c] as i32).unsigned_abs() as u64).sum::<u64>();
+        if d > 8 {
+            n += 1;
+        }
+    }
+    (n, sum as f64 / (3.0 * a.width() as f64 * a.height() as f64))
+}
+
+fn check_against(img: &image::RgbaImage, name: &str) {
+    let reference = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/reference").join(name);
+    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("fr-viewer-{name}"));
+    img.save(&out).unwrap();
+    if std::env::var_os("FR_UPDATE_REFERENCE").is_some() {
+        std::fs::create_dir_all(reference.parent().unwrap()).unwrap();
+        img.save(&reference).unwrap();
+        eprintln!("updated {}", reference.display());
+        return;
+    }
+    let want = image::open(&reference).unwrap_or_else(|e| panic!("cannot read {}: {e} (FR_UPDATE_REFERENCE=1 writes it)", reference.display())).to_rgba8();
+    let (n, mean) = compare(img, &want);
+    eprintln!("{name}: {n} of {} pixels differ by more than 8/255, mean abs difference {mean:.4}/255 (rendered: {})", W * H, out.display());
+    assert!(n <= (W * H / 200) as usize && mean < 1.0, "{name}: {n} pixels differ (mean {mean:.3}); rendered image in {}", out.display());
+}
+
+fn small_scene(name: &str) -> Scene {
+    let d = common::fresh_dir(name);
+    common::write_small_registration(&d);
+    Scene::load(&d).unwrap()
+}
+
+#[test]
+fn renders_the_small_registration_like_the_reference() {
+    let Some(gpu) = gpu_or_skip() else { return };
+    let mut scene = small_scene("render-ref");
+    scene.view.layer_mut(Layer::Target).opacity = 0.45;
+    // No wireframe in the reference: line rasterisation differs between backends (GL vs Vulkan
+    // on llvmpipe: ~1 900 of 76 800 pixels); the toggles test checks the overlay is drawn.
+    scene.selected = Some(0);
+    let mut cam = Camera::default();
+    cam.frame(&scene.visible_bounds());
+    cam.orbit(-45.0, 35.0);
+    let mut r = SceneRenderer::new(&gpu.device);
+    let img = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    check_against(&img, "small_registration.png");
+}
+
+#[test]
+fn toggles_and_views_change_the_image() {
+    let Some(gpu) = gpu_or_skip() else { return };
+    let mut scene = small_scene("render-toggles");
+    let mut cam = Camera::default();
+    cam.frame(&scene.visible_bounds());
+    let mut r = SceneRenderer::new(&gpu.device);
+    let base = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    // Something is drawn: not just background.
+    let bg = base.get_pixel(0, 0).0;
+    let covered = base.pixels().filter(|p| p.0 != bg).count();
+    assert!(covered > (W * H / 10) as usize, "only {covered} pixels drawn");
+    // Hiding every layer and the markers leaves the background.
+    for l in Layer::ALL {
+        scene.view.layer_mut(l).visible = false;
+    }
+    scene.view.landmarks = false;
+    let empty = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    assert!(empty.pixels().all(|p| p.0 == bg));
+    scene.view = Default::default();
+    // The wireframe overlay draws lines over the meshes.
+    scene.view.wireframe = true;
+    let wire = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    assert!(compare(&base, &wire).0 > 1000, "the wireframe overlay changes the image");
+    scene.view.wireframe = false;
+    // Translucency: a half-transparent scan shows the fitted mesh through it.
+    scene.view.layer_mut(Layer::Target).opacity = 0.5;
+    let half = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    assert!(compare(&base, &half).0 > 1000, "opacity changes the image");
+    scene.view.layer_mut(Layer::Target).opacity = 1.0;
+    // The side view differs from the front view.
+    cam.side();
+    let side = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    assert!(compare(&base, &side).0 > 1000);
+    cam.front();
+    let again = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    assert_eq!(compare(&base, &again).0, 0, "rendering is repeatable");
+    // Dragging a landmark re-warps the fitted mesh on the GPU (vertex buffer rewritten in place)
+    // and moves its marker.
+    let lm = scene.target_landmarks[0].point();
+    let (x, y, _) = cam.project(lm, W as f32, H as f32).unwrap();
+    let (o, d) = cam.ray(x + 25.0, y - 10.0, W as f32, H as f32);
+    let hit = scene.target_bvh.ray_hit(o, d, 0.0, f64::INFINITY).expect("the ray hits the scan");
+    scene.begin_edit();
+    scene.move_landmark(0, &hit).unwrap();
+    let moved = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    assert!(compare(&again, &moved).0 > 50, "the edit shows");
+    assert!(scene.undo());
+    let undone = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    assert_eq!(compare(&base, &undone).0, 0, "undo restores the image");
+    // The comparison catches a missing layer (the tolerance is far below a real regression).
+    scene.view.layer_mut(Layer::Fitted).visible = false;
+    let no_fit = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    assert!(compare(&base, &no_fit).0 > (W * H / 200) as usize);
+}
