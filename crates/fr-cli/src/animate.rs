@@ -14,6 +14,8 @@ use fr_core::{Error, Mesh};
 use glam::DVec3;
 use serde::Serialize;
 
+use crate::common::same_file;
+
 /// Marker → boundary method on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum MethodArg {
@@ -141,13 +143,6 @@ fn bad(what: impl Into<String>, msg: impl Into<String>) -> anyhow::Error {
 fn report_path(out: &Path) -> PathBuf {
     let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "out".into());
     out.with_file_name(format!("{stem}.report.json"))
-}
-
-fn same_file(a: &Path, b: &Path) -> bool {
-    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => false,
-    }
 }
 
 /// Refuses outputs that would overwrite an input, and an output in a missing folder's place.

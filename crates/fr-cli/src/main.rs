@@ -12,6 +12,7 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 mod animate;
+mod common;
 mod register;
 mod texture;
 
@@ -73,7 +74,7 @@ fn exit_code(e: &anyhow::Error) -> u8 {
         if let Some(fe) = cause.downcast_ref::<fr_core::Error>() {
             return if fe.is_bad_input() { 2 } else { 1 };
         }
-        if cause.downcast_ref::<register::UsageError>().is_some() {
+        if cause.downcast_ref::<common::UsageError>().is_some() {
             return 2;
         }
     }
@@ -127,7 +128,7 @@ fn demo(d: &DemoArgs, started: Instant) -> Result<()> {
     let a = |p: &str| -> Result<PathBuf> {
         let path = d.assets.join(p);
         if !path.exists() {
-            return Err(anyhow::Error::new(register::UsageError(format!("bundled asset {} not found (use --assets DIR)", path.display()))));
+            return Err(common::usage(format!("bundled asset {} not found (use --assets DIR)", path.display())));
         }
         Ok(path)
     };

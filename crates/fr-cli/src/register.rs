@@ -1,7 +1,7 @@
 //! `fr register`: argument validation, input loading, the pipeline, atomic outputs, the report.
 
 use std::io::IsTerminal;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Mutex;
 use std::time::Instant;
 
@@ -12,21 +12,7 @@ use fr_core::pipeline::{self, InputNames, Mode, RegisterInput, RegisterParams};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
-/// A usage problem found by the CLI itself (exit code 2).
-#[derive(Debug)]
-pub struct UsageError(pub String);
-
-impl std::fmt::Display for UsageError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for UsageError {}
-
-fn usage(msg: impl Into<String>) -> anyhow::Error {
-    anyhow::Error::new(UsageError(msg.into()))
-}
+use crate::common::{rayon_threads, same_file, usage};
 
 /// Pipeline mode on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -102,13 +88,6 @@ struct Inputs {
     tgt: String,
     src_landmarks: String,
     tgt_landmarks: Option<String>,
-}
-
-fn same_file(a: &Path, b: &Path) -> bool {
-    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => false,
-    }
 }
 
 /// Runs `fr register`.
@@ -268,6 +247,3 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
     Ok(())
 }
 
-fn rayon_threads() -> usize {
-    std::env::var("RAYON_NUM_THREADS").ok().and_then(|s| s.parse().ok()).unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-}

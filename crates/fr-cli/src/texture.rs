@@ -16,11 +16,7 @@ use fr_core::texture::{self, RgbaImage, TextureParams, TextureReport, TextureTar
 use fr_core::{Mesh, TextureRef};
 use serde::Serialize;
 
-use crate::register::UsageError;
-
-fn usage(msg: impl Into<String>) -> anyhow::Error {
-    anyhow::Error::new(UsageError(msg.into()))
-}
+use crate::common::{rayon_threads, same_file, usage};
 
 /// Texture options of `fr register`.
 #[derive(clap::Args, Debug, Clone)]
@@ -232,13 +228,6 @@ pub fn skipped(reason: String, params: TextureParams, quiet: bool) -> TextureSec
     TextureSection::skipped(reason, params)
 }
 
-fn same_file(a: &Path, b: &Path) -> bool {
-    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => false,
-    }
-}
-
 /// Checks `--out`: a folder (or missing), and no output overwrites one of `inputs`.
 pub fn check_out(out: &Path, names: &[&str], inputs: &[&Path]) -> Result<()> {
     if out.exists() && !out.is_dir() {
@@ -376,6 +365,3 @@ pub fn summary(s: &TextureSection, out: &Path) {
     }
 }
 
-fn rayon_threads() -> usize {
-    std::env::var("RAYON_NUM_THREADS").ok().and_then(|s| s.parse().ok()).unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-}
