@@ -14,7 +14,7 @@ use fr_core::{Error, Mesh};
 use glam::DVec3;
 use serde::Serialize;
 
-use crate::common::same_file;
+use crate::common::{Run, same_file};
 
 /// Marker → boundary method on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -240,9 +240,8 @@ fn check_fps(fps: f64) -> Result<()> {
 
 #[derive(Serialize)]
 struct TrainReport<'a> {
-    tool: &'static str,
-    command: &'static str,
-    arguments: Vec<String>,
+    #[serde(flatten)]
+    run: Run,
     rest: String,
     frames: String,
     regions_file: String,
@@ -289,9 +288,7 @@ pub fn train(args: &TrainArgs, started: Instant) -> Result<()> {
     create_parent(&args.out)?;
     io::write_json(&args.out, &rig)?;
     let report = TrainReport {
-        tool: "fr",
-        command: "train-markers",
-        arguments: std::env::args().skip(1).collect(),
+        run: Run::new("train-markers"),
         rest: rest_name,
         frames: args.frames.display().to_string(),
         regions_file: args.regions.display().to_string(),
@@ -327,9 +324,8 @@ pub fn train(args: &TrainArgs, started: Instant) -> Result<()> {
 
 #[derive(Serialize)]
 struct AnimateReport {
-    tool: &'static str,
-    command: &'static str,
-    arguments: Vec<String>,
+    #[serde(flatten)]
+    run: Run,
     rig: String,
     rest: String,
     markers_file: String,
@@ -382,9 +378,7 @@ pub fn animate(args: &AnimateArgs, started: Instant) -> Result<()> {
     };
     let write_seconds = t_write.elapsed().as_secs_f64();
     let report = AnimateReport {
-        tool: "fr",
-        command: "animate",
-        arguments: std::env::args().skip(1).collect(),
+        run: Run::new("animate"),
         rig: args.rig.display().to_string(),
         rest: rest_path.display().to_string(),
         markers_file: args.markers.display().to_string(),
@@ -411,9 +405,8 @@ pub fn animate(args: &AnimateArgs, started: Instant) -> Result<()> {
 
 #[derive(Serialize)]
 struct RetargetCliReport<'a> {
-    tool: &'static str,
-    command: &'static str,
-    arguments: Vec<String>,
+    #[serde(flatten)]
+    run: Run,
     src: String,
     registered: String,
     anim: String,
@@ -483,9 +476,7 @@ pub fn retarget(args: &RetargetArgs, started: Instant) -> Result<()> {
     };
     let write_seconds = t_write.elapsed().as_secs_f64();
     let report = RetargetCliReport {
-        tool: "fr",
-        command: "retarget",
-        arguments: std::env::args().skip(1).collect(),
+        run: Run::new("retarget"),
         src: args.src.display().to_string(),
         registered: args.registered.display().to_string(),
         anim: args.anim.display().to_string(),

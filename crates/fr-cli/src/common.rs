@@ -32,3 +32,25 @@ pub fn same_file(a: &Path, b: &Path) -> bool {
 pub fn rayon_threads() -> usize {
     std::env::var("RAYON_NUM_THREADS").ok().and_then(|s| s.parse().ok()).unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
 }
+
+/// What every report says about the run itself (flattened into each command's report).
+#[derive(Debug, serde::Serialize)]
+pub struct Run {
+    /// Always "fr".
+    pub tool: &'static str,
+    /// The subcommand.
+    pub command: &'static str,
+    /// fr-core's version.
+    pub version: &'static str,
+    /// The command line after the program name.
+    pub arguments: Vec<String>,
+    /// Worker threads.
+    pub threads: usize,
+}
+
+impl Run {
+    /// The current run of `command`.
+    pub fn new(command: &'static str) -> Run {
+        Run { tool: "fr", command, version: fr_core::VERSION, arguments: std::env::args().skip(1).collect(), threads: rayon_threads() }
+    }
+}

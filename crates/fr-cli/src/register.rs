@@ -12,7 +12,7 @@ use fr_core::pipeline::{self, InputNames, Mode, RegisterInput, RegisterParams};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
-use crate::common::{rayon_threads, same_file, usage};
+use crate::common::{Run, same_file, usage};
 
 /// Pipeline mode on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -63,12 +63,10 @@ pub struct RegisterArgs {
 /// Report written by the CLI: the pipeline's report plus what the CLI did.
 #[derive(Serialize)]
 struct CliReport<'a> {
-    tool: &'static str,
-    command: &'static str,
-    arguments: Vec<String>,
+    #[serde(flatten)]
+    run: Run,
     inputs: Inputs,
     outputs: Vec<String>,
-    threads: usize,
     /// Wall time of the whole command, seconds (reading, registration, writing).
     total_seconds: f64,
     /// Reading inputs, seconds.
@@ -210,9 +208,7 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
     io::write_target_landmarks(out("landmarks_target.json"), &reg.target_landmarks)?;
     let write_seconds = t_write.elapsed().as_secs_f64();
     let report = CliReport {
-        tool: "fr",
-        command: "register",
-        arguments: std::env::args().skip(1).collect(),
+        run: Run::new("register"),
         inputs: Inputs {
             src: args.src.display().to_string(),
             tgt: args.tgt.display().to_string(),
@@ -220,7 +216,6 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
             tgt_landmarks: args.tgt_landmarks.as_ref().map(|p| p.display().to_string()),
         },
         outputs,
-        threads: rayon_threads(),
         total_seconds: started.elapsed().as_secs_f64(),
         read_seconds,
         register_seconds,

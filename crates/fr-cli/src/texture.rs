@@ -16,7 +16,7 @@ use fr_core::texture::{self, RgbaImage, TextureParams, TextureReport, TextureTar
 use fr_core::{Mesh, TextureRef};
 use serde::Serialize;
 
-use crate::common::{rayon_threads, same_file, usage};
+use crate::common::{Run, same_file, usage};
 
 /// Texture options of `fr register`.
 #[derive(clap::Args, Debug, Clone)]
@@ -245,13 +245,10 @@ pub fn check_out(out: &Path, names: &[&str], inputs: &[&Path]) -> Result<()> {
 /// Report of `fr texture`.
 #[derive(Serialize)]
 struct CliReport<'a> {
-    tool: &'static str,
-    command: &'static str,
-    version: &'static str,
-    arguments: Vec<String>,
+    #[serde(flatten)]
+    run: Run,
     inputs: Inputs,
     outputs: Vec<String>,
-    threads: usize,
     /// Wall time of the whole command, seconds.
     total_seconds: f64,
     /// Reading inputs, seconds.
@@ -326,10 +323,7 @@ pub fn run(args: &TextureArgs, started: Instant) -> Result<()> {
         }
     };
     let report = CliReport {
-        tool: "fr",
-        command: "texture",
-        version: fr_core::VERSION,
-        arguments: std::env::args().skip(1).collect(),
+        run: Run::new("texture"),
         inputs: Inputs {
             registered: registered.display().to_string(),
             tgt: args.tgt.display().to_string(),
@@ -337,7 +331,6 @@ pub fn run(args: &TextureArgs, started: Instant) -> Result<()> {
             config: args.config.as_ref().map(|p| p.display().to_string()),
         },
         outputs: outputs.iter().map(|s| s.to_string()).collect(),
-        threads: rayon_threads(),
         total_seconds: started.elapsed().as_secs_f64(),
         read_seconds,
         texture: &section,
