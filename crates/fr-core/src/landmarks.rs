@@ -160,9 +160,8 @@ pub fn search(
     bvh: &Bvh,
     params: &LandmarkSearchParams,
 ) -> Result<Vec<LandmarkMatch>> {
-    let aligned_mesh = source.with_positions(aligned.to_vec());
-    let normals = aligned_mesh.vertex_normals();
-    let face = aligned_mesh.bounds().diagonal();
+    let normals = source.vertex_normals_at(aligned);
+    let face = crate::Aabb::from_points(aligned).diagonal();
     let src_tree = PointTree::new(aligned);
     let target = IcpTarget { tree, normals: Some(target_normals), border: Some(target_border) };
     landmarks

@@ -110,9 +110,15 @@ impl Mesh {
 
     /// Area-weighted vertex normals (unit length; zero for vertices of degenerate triangles only).
     pub fn vertex_normals(&self) -> Vec<DVec3> {
-        let mut n = vec![DVec3::ZERO; self.positions.len()];
-        for (f, t) in self.triangles.iter().enumerate() {
-            let [a, b, c] = self.corners(f);
+        self.vertex_normals_at(&self.positions)
+    }
+
+    /// Vertex normals of this topology with the vertices at `positions` (one per vertex), e.g. a
+    /// fit in progress, without building a mesh for it.
+    pub fn vertex_normals_at(&self, positions: &[DVec3]) -> Vec<DVec3> {
+        let mut n = vec![DVec3::ZERO; positions.len()];
+        for t in &self.triangles {
+            let [a, b, c] = t.map(|i| positions[i as usize]);
             let fnrm = (b - a).cross(c - a); // length = 2 × area
             for &i in t {
                 n[i as usize] += fnrm;

@@ -194,7 +194,7 @@ pub fn refine(source: &Mesh, fitted: &[DVec3], landmarks: &[(u32, DVec3)], targe
         .filter(|c| !is_landmark.contains(c))
         .collect();
     for &lambda in &params.regularization {
-        let normals = source.with_positions(x.clone()).vertex_normals();
+        let normals = source.vertex_normals_at(&x);
         let pairs: Vec<Pair> = controls
             .par_iter()
             .map(|&c| pair(x[c as usize], normals[c as usize], target, params.max_distance * diag, cos_min, params.reject_border))
@@ -221,7 +221,7 @@ pub fn refine(source: &Mesh, fitted: &[DVec3], landmarks: &[(u32, DVec3)], targe
     let neighbors = source.vertex_neighbors();
     for pass in 0..params.projection_passes {
         let last = pass + 1 == params.projection_passes;
-        let normals = source.with_positions(x.clone()).vertex_normals();
+        let normals = source.vertex_normals_at(&x);
         let pairs: Vec<Pair> = x
             .par_iter()
             .zip(&normals)
