@@ -39,7 +39,11 @@ fn marker_training_on_the_bundled_clip() {
     let (a, b) = clip.split_at(60);
     let rig2 = animation::train(&rest, "ict", &regions, &markers, a, b, &TrainParams::default()).unwrap();
     let t2 = &rig2.training;
-    eprintln!("marker training (clip first half → second half): seed {:.1} %, ridge {:.1} %", 100.0 * t2.seed_test.unwrap().relative, 100.0 * t2.ridge_test.unwrap().relative);
+    eprintln!(
+        "marker training (clip first half → second half): seed {:.1} %, ridge {:.1} %",
+        100.0 * t2.seed_test.unwrap().relative,
+        100.0 * t2.ridge_test.unwrap().relative
+    );
     assert!((12..=20).contains(&t.markers));
     // Measured (18 regions, 19 markers): seed 17.6 %, ridge 25.3 %, MVC floor 17.6 %; first half →
     // second half: 31.0 % both. The aim (ridge ≤ 15 %) is not reached: the floor — MVC

@@ -8,11 +8,10 @@
 //! Thresholds are the acceptance figures; the ground truth itself measures 0.02–0.03 % D
 //! (remeshed) and 0.05–0.06 % D (scans) surface error, from re-triangulation and scan noise.
 
-
 use fr_core::io;
-use fr_tests::{assets, cases, median, register, Case};
 use fr_core::landmarks::TargetLandmark;
 use fr_core::pipeline::{self, InputNames, Mode, RegisterInput, RegisterParams, Registration};
+use fr_tests::{Case, assets, cases, median, register};
 
 fn iod(lms: &[TargetLandmark]) -> f64 {
     let p = |n: &str| lms.iter().find(|l| l.name == n).unwrap().point();
@@ -33,12 +32,7 @@ fn measure(case: &Case, reg: &Registration) -> Measured {
     let d = target.bounds().diagonal();
     let corr = median(covered.iter().map(|&i| reg.fitted.positions[i].distance(gt.positions[i])).collect());
     let truth = io::read_target_landmarks(case.dir.join("target_landmarks.json")).unwrap();
-    let lm_err = median(
-        reg.target_landmarks
-            .iter()
-            .map(|f| truth.iter().find(|t| t.name == f.name).unwrap().point().distance(f.point()))
-            .collect(),
-    );
+    let lm_err = median(reg.target_landmarks.iter().map(|f| truth.iter().find(|t| t.name == f.name).unwrap().point().distance(f.point())).collect());
     Measured { landmark_iod: lm_err / iod(&truth), correspondence_d: corr / d, surface_d: reg.report.surface_error.median }
 }
 
@@ -103,13 +97,25 @@ fn registration_with_target_landmarks_meets_the_golden_figures() {
 #[test]
 fn ict_onto_lee_perry_smith_automatically() {
     let dir = assets().join("lee_perry_smith");
-    let reg = register(&assets().join("ict_face/ict_face_neutral.obj"), &assets().join("ict_face/landmarks.json"), &dir.join("lee_perry_smith.obj"), None, Mode::Refined);
+    let reg = register(
+        &assets().join("ict_face/ict_face_neutral.obj"),
+        &assets().join("ict_face/landmarks.json"),
+        &dir.join("lee_perry_smith.obj"),
+        None,
+        Mode::Refined,
+    );
     let approx = io::read_target_landmarks(dir.join("landmarks_approx.json")).unwrap();
     let iod = iod(&approx);
     let errs: Vec<f64> = approx.iter().map(|a| reg.target_landmarks.iter().find(|f| f.name == a.name).unwrap().point().distance(a.point()) / iod).collect();
     let lm = median(errs.clone());
     let surf = reg.report.surface_error.median;
-    eprintln!("ICT → Lee: 14 approximate landmarks median {:.2} % IOD (max {:.2}), surface median {:.4} % D over {} vertices", 100.0 * lm, 100.0 * errs.iter().cloned().fold(0.0, f64::max), 100.0 * surf, reg.report.surface_error.count);
+    eprintln!(
+        "ICT → Lee: 14 approximate landmarks median {:.2} % IOD (max {:.2}), surface median {:.4} % D over {} vertices",
+        100.0 * lm,
+        100.0 * errs.iter().cloned().fold(0.0, f64::max),
+        100.0 * surf,
+        reg.report.surface_error.count
+    );
     assert!(lm <= 0.06, "landmark median {:.2} % IOD", 100.0 * lm);
     assert!(surf <= 0.001, "surface median {:.4} % D", 100.0 * surf);
     assert!(reg.report.surface_error.count > 5000, "face area too small: {}", reg.report.surface_error.count);

@@ -18,11 +18,11 @@
 
 use std::path::Path;
 
+use fr_core::Mesh;
 use fr_core::io;
 use fr_core::pipeline::Mode;
-use fr_tests::{assets, cases, register, source, Case};
 use fr_core::texture::{self, TexelState, TextureParams, TextureTarget};
-use fr_core::Mesh;
+use fr_tests::{Case, assets, cases, register, source};
 use glam::{DVec2, DVec3};
 use image::RgbaImage;
 
@@ -60,7 +60,13 @@ fn measure(dir: &Path, fitted: &Mesh) -> Measured {
             n_cov += 1;
         }
     }
-    Measured { mean: sum / n as f64, mean_covered: sum_cov / n_cov.max(1) as f64, coverage: n_cov as f64 / n as f64, evaluated: n, seconds: s.report.total_seconds }
+    Measured {
+        mean: sum / n as f64,
+        mean_covered: sum_cov / n_cov.max(1) as f64,
+        coverage: n_cov as f64 / n as f64,
+        evaluated: n,
+        seconds: s.report.total_seconds,
+    }
 }
 
 #[test]
@@ -312,4 +318,3 @@ fn ict_onto_lee_perry_smith_textured_render() {
         }
     }
 }
-

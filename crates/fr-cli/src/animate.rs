@@ -398,7 +398,14 @@ pub fn animate(args: &AnimateArgs, started: Instant) -> Result<()> {
     };
     io::write_json(&rp, &report)?;
     if !args.quiet {
-        eprintln!("fr: animated {} frames from {} markers ({:?}) in {:.3} s; {}", fields.len(), anim.marker_names.len(), method, animate_seconds, args.out.display());
+        eprintln!(
+            "fr: animated {} frames from {} markers ({:?}) in {:.3} s; {}",
+            fields.len(),
+            anim.marker_names.len(),
+            method,
+            animate_seconds,
+            args.out.display()
+        );
     }
     Ok(())
 }

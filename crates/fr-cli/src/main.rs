@@ -155,4 +155,3 @@ fn demo(d: &DemoArgs, started: Instant) -> Result<()> {
     }
     Ok(())
 }
-

@@ -157,13 +157,7 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
         target: args.tgt.display().to_string(),
         target_landmarks: args.tgt_landmarks.as_ref().map(|p| p.display().to_string()),
     };
-    let input = RegisterInput {
-        source: &source,
-        source_landmarks: &source_landmarks,
-        target: &target,
-        target_landmarks: target_landmarks.as_deref(),
-        names,
-    };
+    let input = RegisterInput { source: &source, source_landmarks: &source_landmarks, target: &target, target_landmarks: target_landmarks.as_deref(), names };
     let bar = show.then(|| {
         let b = ProgressBar::new_spinner();
         b.set_style(ProgressStyle::with_template("{spinner} {elapsed_precise} {msg}").unwrap_or_else(|_| ProgressStyle::default_spinner()));
@@ -241,4 +235,3 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
     }
     Ok(())
 }
-

@@ -151,9 +151,7 @@ pub fn prepare(target: &Mesh, tgt: &Path, allow_missing: bool) -> Result<Prepare
                 TextureRef::File(p) => p.display().to_string(),
                 TextureRef::Embedded { mime, .. } => format!("{} (embedded {mime})", tgt.display()),
             };
-            io::load_texture(t, &io::Limits::default())
-                .with_context(|| format!("texture of {}", tgt.display()))
-                .map(|img| Prepared::Ready { image: img, name })
+            io::load_texture(t, &io::Limits::default()).with_context(|| format!("texture of {}", tgt.display())).map(|img| Prepared::Ready { image: img, name })
         }
     };
     match loaded {
@@ -357,4 +355,3 @@ pub fn summary(s: &TextureSection, out: &Path) {
         );
     }
 }
-

@@ -132,7 +132,11 @@ fn bad_input_is_refused_with_exit_code_2() {
     // Markers outside the mesh.
     let bad_markers = d.join("markers_bad.json");
     std::fs::write(&bad_markers, r#"{"markers": [{"name": "a", "vertex": 12}, {"name": "b", "vertex": 99999}]}"#).unwrap();
-    expect_bad(&["train-markers", "--rest", s(&src), "--frames", s(&glb), "--regions", s(&regions), "--markers", s(&bad_markers), "--out", s(&rig_out)], &["outside the mesh", "99999"], &rig_out);
+    expect_bad(
+        &["train-markers", "--rest", s(&src), "--frames", s(&glb), "--regions", s(&regions), "--markers", s(&bad_markers), "--out", s(&rig_out)],
+        &["outside the mesh", "99999"],
+        &rig_out,
+    );
     // A region that does not enclose its interior (an interior vertex far from its loop).
     let mut rf = io::read_regions(&regions).unwrap();
     let far = rf.regions[1].interior.as_ref().unwrap()[0];
@@ -140,12 +144,20 @@ fn bad_input_is_refused_with_exit_code_2() {
     rf.regions[1].interior.as_mut().unwrap().retain(|&v| v != far);
     let bad_regions = d.join("regions_bad.json");
     io::write_regions(&bad_regions, &rf).unwrap();
-    expect_bad(&["train-markers", "--rest", s(&src), "--frames", s(&glb), "--regions", s(&bad_regions), "--markers", s(&markers), "--out", s(&rig_out)], &["not enclosed", "regions_bad.json"], &rig_out);
+    expect_bad(
+        &["train-markers", "--rest", s(&src), "--frames", s(&glb), "--regions", s(&bad_regions), "--markers", s(&markers), "--out", s(&rig_out)],
+        &["not enclosed", "regions_bad.json"],
+        &rig_out,
+    );
     // A loop that is not closed along mesh edges.
     let mut rf = io::read_regions(&regions).unwrap();
     rf.regions[2].boundary.remove(5);
     io::write_regions(&bad_regions, &rf).unwrap();
-    expect_bad(&["train-markers", "--rest", s(&src), "--frames", s(&glb), "--regions", s(&bad_regions), "--markers", s(&markers), "--out", s(&rig_out)], &["not closed"], &rig_out);
+    expect_bad(
+        &["train-markers", "--rest", s(&src), "--frames", s(&glb), "--regions", s(&bad_regions), "--markers", s(&markers), "--out", s(&rig_out)],
+        &["not closed"],
+        &rig_out,
+    );
 
     // Frames with a different vertex count.
     let frames = d.join("frames");
@@ -155,7 +167,11 @@ fn bad_input_is_refused_with_exit_code_2() {
     let out = d.join("ret.glb");
     let fitted = assets().join("cases/ict_remesh_fullrot_expr/case_000/gt_registered.obj");
     expect_bad(&["retarget", "--src", s(&src), "--registered", s(&fitted), "--anim", s(&frames), "--out", s(&out)], &["f001.obj", "vertices"], &out);
-    expect_bad(&["train-markers", "--rest", s(&src), "--frames", s(&frames), "--regions", s(&regions), "--markers", s(&markers), "--out", s(&rig_out)], &["f001.obj", "vertices"], &rig_out);
+    expect_bad(
+        &["train-markers", "--rest", s(&src), "--frames", s(&frames), "--regions", s(&regions), "--markers", s(&markers), "--out", s(&rig_out)],
+        &["f001.obj", "vertices"],
+        &rig_out,
+    );
     // A fitted model that is not the source registered.
     expect_bad(&["retarget", "--src", s(&src), "--registered", s(&frames.join("f001.obj")), "--anim", s(&glb), "--out", s(&out)], &["same topology"], &out);
 
@@ -175,7 +191,14 @@ fn bad_input_is_refused_with_exit_code_2() {
     expect_bad(&["animate", "--rig", s(&rig), "--markers", s(&missing), "--out", s(&anim_out)], &["missing frames", "missing.csv"], &anim_out);
     let nan = variant("nan.csv", &|t| {
         t.lines()
-            .map(|l| if l.starts_with("1,brow_l,") { let f: Vec<&str> = l.split(',').collect(); format!("1,brow_l,NaN,{},{}", f[3], f[4]) } else { l.to_string() })
+            .map(|l| {
+                if l.starts_with("1,brow_l,") {
+                    let f: Vec<&str> = l.split(',').collect();
+                    format!("1,brow_l,NaN,{},{}", f[3], f[4])
+                } else {
+                    l.to_string()
+                }
+            })
             .collect::<Vec<_>>()
             .join("\n")
     });

@@ -148,7 +148,14 @@ fn malformed_meshes() {
         (write(&d, "empty.obj", ""), vec!["empty.obj"]),
         (write(&d, "novertex.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n"), vec!["novertex.obj"]),
         (write(&d, "bad.ply", "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n0\n1\n"), vec!["bad.ply"]),
-        (write(&d, "huge.ply", "ply\nformat binary_little_endian 1.0\nelement vertex 1000000000000\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"), vec!["huge.ply"]),
+        (
+            write(
+                &d,
+                "huge.ply",
+                "ply\nformat binary_little_endian 1.0\nelement vertex 1000000000000\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n",
+            ),
+            vec!["huge.ply"],
+        ),
         (write(&d, "bad.glb", "glTF\u{2}\0\0\0\u{c}\0\0\0"), vec!["bad.glb"]),
         (write(&d, "bad.gltf", "{\"asset\": {\"version\": \"2.0\"}, \"meshes\": [{\"primitives\": [{\"attributes\": {\"POSITION\": 7}}]}]}"), vec!["bad.gltf"]),
     ];
@@ -191,13 +198,44 @@ fn malformed_and_degenerate_landmarks() {
         }
     }
     let flat = write(&d, "flat.obj", &obj);
-    expect_bad_input(&flat, &lm_file("coplanar.json", &[("a", 0), ("b", 5), ("c", 30), ("d", 35), ("e", 14)]), &tgt, None, &out, &["coplanar.json", "coplanar"]);
+    expect_bad_input(
+        &flat,
+        &lm_file("coplanar.json", &[("a", 0), ("b", 5), ("c", 30), ("d", 35), ("e", 14)]),
+        &tgt,
+        None,
+        &out,
+        &["coplanar.json", "coplanar"],
+    );
 
     // Target landmarks: too few matching names, NaN, duplicate names.
     let tl = |name: &str, body: &str| write(&d, name, &format!("{{\"landmarks\": [{body}]}}"));
-    expect_bad_input(&src, &lm, &tgt, Some(&tl("tfew.json", "{\"name\": \"ibug_30\", \"position\": [0, 0, 0]}, {\"name\": \"nobody\", \"position\": [1, 0, 0]}")), &out, &["tfew.json"]);
-    expect_bad_input(&src, &lm, &tgt, Some(&tl("tdup.json", "{\"name\": \"ibug_30\", \"position\": [0, 0, 0]}, {\"name\": \"ibug_30\", \"position\": [1, 0, 0]}")), &out, &["tdup.json"]);
-    expect_bad_input(&src, &lm, &tgt, Some(&tl("tcollinear.json", "{\"name\": \"ibug_30\", \"position\": [0, 0, 0]}, {\"name\": \"ibug_31\", \"position\": [1, 0, 0]}, {\"name\": \"ibug_32\", \"position\": [2, 0, 0]}")), &out, &["tcollinear.json", "collinear"]);
+    expect_bad_input(
+        &src,
+        &lm,
+        &tgt,
+        Some(&tl("tfew.json", "{\"name\": \"ibug_30\", \"position\": [0, 0, 0]}, {\"name\": \"nobody\", \"position\": [1, 0, 0]}")),
+        &out,
+        &["tfew.json"],
+    );
+    expect_bad_input(
+        &src,
+        &lm,
+        &tgt,
+        Some(&tl("tdup.json", "{\"name\": \"ibug_30\", \"position\": [0, 0, 0]}, {\"name\": \"ibug_30\", \"position\": [1, 0, 0]}")),
+        &out,
+        &["tdup.json"],
+    );
+    expect_bad_input(
+        &src,
+        &lm,
+        &tgt,
+        Some(&tl(
+            "tcollinear.json",
+            "{\"name\": \"ibug_30\", \"position\": [0, 0, 0]}, {\"name\": \"ibug_31\", \"position\": [1, 0, 0]}, {\"name\": \"ibug_32\", \"position\": [2, 0, 0]}",
+        )),
+        &out,
+        &["tcollinear.json", "collinear"],
+    );
 }
 
 #[test]

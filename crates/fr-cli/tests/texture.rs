@@ -67,7 +67,9 @@ fn register_with_texture_then_texture_alone() {
     validate_gltf(&out.join("registered.glb"));
     // Report: every registration field still there, plus the texture section.
     let r = report(&out.join("report.json"));
-    for k in ["tool", "command", "arguments", "inputs", "outputs", "threads", "total_seconds", "read_seconds", "register_seconds", "write_seconds", "registration"] {
+    for k in
+        ["tool", "command", "arguments", "inputs", "outputs", "threads", "total_seconds", "read_seconds", "register_seconds", "write_seconds", "registration"]
+    {
         assert!(r.get(k).is_some(), "report lacks {k}");
     }
     let t = &r["texture"];
@@ -202,11 +204,11 @@ fn target_without_uvs_is_an_error() {
 #[test]
 fn texture_options_need_texture() {
     let (src, lm) = ict();
-    let o = fr(&["register", "--src", s(&src), "--src-landmarks", s(&lm), "--tgt", s(&case().join("target.obj")), "--out", "/tmp/never", "--texture-size", "512"]);
+    let o =
+        fr(&["register", "--src", s(&src), "--src-landmarks", s(&lm), "--tgt", s(&case().join("target.obj")), "--out", "/tmp/never", "--texture-size", "512"]);
     assert_eq!(o.status.code(), Some(2));
     let help = String::from_utf8_lossy(&fr(&["texture", "--help"]).stdout).to_string();
     for opt in ["--registered", "--tgt", "--out", "--size", "--padding", "--allow-missing-texture", "--fallback-texture"] {
         assert!(help.contains(opt), "help lacks {opt}");
     }
 }
-

@@ -13,16 +13,11 @@ use common::{QUERIES, near_surface, torus};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use fr_core::bvh::Bvh;
 
-
 fn bench(c: &mut Criterion) {
     let mesh = torus(7);
     let diag = mesh.bounds().diagonal();
     let bvh = Bvh::from_mesh(&mesh);
-    eprintln!(
-        "mesh: {} triangles, diagonal {diag:.3}; rayon threads: {}",
-        mesh.triangles.len(),
-        rayon::current_num_threads()
-    );
+    eprintln!("mesh: {} triangles, diagonal {diag:.3}; rayon threads: {}", mesh.triangles.len(), rayon::current_num_threads());
 
     let mut g = c.benchmark_group("bvh");
     g.sample_size(10);
@@ -40,9 +35,7 @@ fn bench(c: &mut Criterion) {
 
     // Registration: closest points from points within 1% of the diagonal, no distance limit.
     let (points, _) = near_surface(&mesh, 0.01 * diag, 2);
-    g.bench_function("closest_points_1M", |b| {
-        b.iter(|| bvh.closest_points(black_box(&points), f64::INFINITY))
-    });
+    g.bench_function("closest_points_1M", |b| b.iter(|| bvh.closest_points(black_box(&points), f64::INFINITY)));
     g.finish();
 }
 

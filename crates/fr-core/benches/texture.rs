@@ -20,7 +20,6 @@ use fr_core::io;
 use fr_core::pipeline::{self, InputNames, RegisterInput, RegisterParams};
 use fr_core::texture::{self, TextureParams, TextureTarget};
 
-
 fn ict_on_lee() -> (Mesh, Mesh, fr_core::texture::RgbaImage) {
     let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets");
     let src = io::read_mesh_default(assets.join("ict_face/ict_face_neutral.obj")).unwrap();

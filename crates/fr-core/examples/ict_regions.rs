@@ -31,10 +31,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let dir = PathBuf::from(args.first().map(String::as_str).unwrap_or("assets/ict_face"));
     let mesh = io::read_mesh(dir.join("ict_face_neutral.obj"), &io::Limits::default())?;
     let lms = io::read_source_landmarks(dir.join("landmarks.json"))?;
-    let lm: HashMap<usize, DVec3> = lms
-        .iter()
-        .filter_map(|l| l.name.strip_prefix("ibug_").and_then(|s| s.parse().ok()).map(|k: usize| (k, mesh.positions[l.vertex as usize])))
-        .collect();
+    let lm: HashMap<usize, DVec3> =
+        lms.iter().filter_map(|l| l.name.strip_prefix("ibug_").and_then(|s| s.parse().ok()).map(|k: usize| (k, mesh.positions[l.vertex as usize]))).collect();
     let lv: HashMap<usize, u32> = lms.iter().filter_map(|l| l.name.strip_prefix("ibug_").and_then(|s| s.parse().ok()).map(|k: usize| (k, l.vertex))).collect();
     let p = |k: usize| lm[&k];
     let lerp = |a: DVec3, b: DVec3, t: f64| a + (b - a) * t;
@@ -189,14 +187,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             return Err(format!("region {name}: {} boundary edges in more than one loop (a hole?)", next.len()).into());
         }
         let on_loop: std::collections::HashSet<u32> = lp.iter().copied().collect();
-        let mut interior: Vec<u32> = mesh
-            .triangles
-            .iter()
-            .enumerate()
-            .filter(|(f, _)| label[*f] == r)
-            .flat_map(|(_, t)| t.iter().copied())
-            .filter(|v| !on_loop.contains(v))
-            .collect();
+        let mut interior: Vec<u32> =
+            mesh.triangles.iter().enumerate().filter(|(f, _)| label[*f] == r).flat_map(|(_, t)| t.iter().copied()).filter(|v| !on_loop.contains(v)).collect();
         interior.sort_unstable();
         interior.dedup();
         regions.push(RegionSpec { name: name.to_string(), boundary: lp, interior: Some(interior) });
@@ -326,10 +318,13 @@ fn preview(mesh: &fr_core::Mesh, label: &[i32], path: &str) -> Result<(), Box<dy
     let mut depth = vec![f64::NEG_INFINITY; (w * h) as usize];
     let normals = mesh.face_normals();
     for (f, t) in mesh.triangles.iter().enumerate() {
-        let q: Vec<(f64, f64, f64)> = t.iter().map(|&v| {
-            let p = mesh.positions[v as usize];
-            ((p.x - b.min.x) * s, (b.max.y - p.y) * s, p.z)
-        }).collect();
+        let q: Vec<(f64, f64, f64)> = t
+            .iter()
+            .map(|&v| {
+                let p = mesh.positions[v as usize];
+                ((p.x - b.min.x) * s, (b.max.y - p.y) * s, p.z)
+            })
+            .collect();
         let col = if label[f] < 0 {
             [200u8, 200, 200]
         } else {
@@ -337,8 +332,10 @@ fn preview(mesh: &fr_core::Mesh, label: &[i32], path: &str) -> Result<(), Box<dy
             [((k * 97) % 200 + 40) as u8, ((k * 57 + 80) % 200 + 40) as u8, ((k * 151 + 20) % 200 + 40) as u8]
         };
         let shade = normals[f].z.abs() * 0.6 + 0.4;
-        let (x0, x1) = (q.iter().map(|a| a.0).fold(f64::INFINITY, f64::min).max(0.0) as u32, q.iter().map(|a| a.0).fold(0.0, f64::max).min(w as f64 - 1.0) as u32);
-        let (y0, y1) = (q.iter().map(|a| a.1).fold(f64::INFINITY, f64::min).max(0.0) as u32, q.iter().map(|a| a.1).fold(0.0, f64::max).min(h as f64 - 1.0) as u32);
+        let (x0, x1) =
+            (q.iter().map(|a| a.0).fold(f64::INFINITY, f64::min).max(0.0) as u32, q.iter().map(|a| a.0).fold(0.0, f64::max).min(w as f64 - 1.0) as u32);
+        let (y0, y1) =
+            (q.iter().map(|a| a.1).fold(f64::INFINITY, f64::min).max(0.0) as u32, q.iter().map(|a| a.1).fold(0.0, f64::max).min(h as f64 - 1.0) as u32);
         for y in y0..=y1 {
             for x in x0..=x1 {
                 let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);

@@ -19,7 +19,7 @@ use serde::Serialize;
 
 use crate::icp::{self, Cloud, IcpParams, IcpResult, IcpTarget};
 use crate::rigid::{self, Similarity};
-use crate::spatial::{farthest_point_sample, PointTree};
+use crate::spatial::{PointTree, farthest_point_sample};
 use crate::{Error, Mesh, Result};
 
 /// Parameters of the automatic alignment.
@@ -271,7 +271,8 @@ pub fn automatic(source: &Mesh, target: &AlignTarget, params: &AlignParams) -> R
     let bt = best.target_from_source;
     let different = |t: &Similarity| {
         let c_best = bt.apply(src_centroid);
-        t.apply(src_centroid).distance(c_best) > 0.05 * src_diag * bt.scale || (t.rotation.transpose() * bt.rotation).to_cols_array().iter().zip(DMat3::IDENTITY.to_cols_array()).any(|(a, b)| (a - b).abs() > 0.1)
+        t.apply(src_centroid).distance(c_best) > 0.05 * src_diag * bt.scale
+            || (t.rotation.transpose() * bt.rotation).to_cols_array().iter().zip(DMat3::IDENTITY.to_cols_array()).any(|(a, b)| (a - b).abs() > 0.1)
     };
     let runner_up_score = fine_results.iter().skip(1).find(|(_, r)| different(&r.target_from_source)).map_or(0.0, |r| r.0);
     Ok(Alignment { target_from_source: bt, method: "automatic", hypotheses: hyps.len(), score: best_score, runner_up_score, icp: Some(best), stage_seconds })
@@ -287,10 +288,7 @@ mod tests {
         assert!(rs.iter().all(|r| (r.determinant() - 1.0).abs() < 1e-9));
         // Every one of a few probe rotations is within 35° of some sample.
         for probe in rotation_samples(37) {
-            let best = rs
-                .iter()
-                .map(|r| Similarity { rotation: r.transpose() * probe, ..Similarity::IDENTITY }.angle())
-                .fold(f64::INFINITY, f64::min);
+            let best = rs.iter().map(|r| Similarity { rotation: r.transpose() * probe, ..Similarity::IDENTITY }.angle()).fold(f64::INFINITY, f64::min);
             assert!(best < 35f64.to_radians(), "{}", best.to_degrees());
         }
     }

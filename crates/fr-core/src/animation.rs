@@ -109,10 +109,7 @@ impl RegionSet {
         }
         for v in 0..n {
             if let (Some(i), Some(b)) = (interior_of[v], boundary_of[v]) {
-                return Err(err(format!(
-                    "vertex {v} is interior to {:?} and on the boundary of {:?}",
-                    file.regions[i].name, file.regions[b].name
-                )));
+                return Err(err(format!("vertex {v} is interior to {:?} and on the boundary of {:?}", file.regions[i].name, file.regions[b].name)));
             }
         }
         // Projected onto each region's best-fit plane (PCA). Projecting along the region's mean
@@ -263,7 +260,9 @@ fn region_interior(topo: &Topology, spec: &RegionSpec, n: usize) -> std::result:
     let left = flood(&seeds_l);
     let right = flood(&seeds_r);
     if (0..nt).any(|f| left[f] && right[f]) {
-        return Err("the boundary loop does not enclose its interior: the two sides of the loop are connected (does it cross itself or run into a mesh border?)".into());
+        return Err(
+            "the boundary loop does not enclose its interior: the two sides of the loop are connected (does it cross itself or run into a mesh border?)".into(),
+        );
     }
     let side_vertices = |side: &[bool]| -> Vec<u32> {
         let mut inside = vec![false; n];
@@ -294,13 +293,11 @@ fn region_interior(topo: &Topology, spec: &RegionSpec, n: usize) -> std::result:
             let in_r: std::collections::HashSet<u32> = rv.iter().copied().collect();
             if !given.iter().all(|v| in_l.contains(v)) && !given.iter().all(|v| in_r.contains(v)) {
                 // Name a vertex that is on neither side, or on the minority side.
-                let bad = given
-                    .iter()
-                    .find(|v| !in_l.contains(v) && !in_r.contains(v))
-                    .or_else(|| given.iter().find(|v| !in_l.contains(v)))
-                    .copied()
-                    .unwrap_or(0);
-                return Err(format!("interior vertex {bad} is not enclosed by the boundary loop (the listed interior lies on both sides of the loop, or off it)"));
+                let bad =
+                    given.iter().find(|v| !in_l.contains(v) && !in_r.contains(v)).or_else(|| given.iter().find(|v| !in_l.contains(v))).copied().unwrap_or(0);
+                return Err(format!(
+                    "interior vertex {bad} is not enclosed by the boundary loop (the listed interior lies on both sides of the loop, or off it)"
+                ));
             }
             let mut v = given.clone();
             v.sort_unstable();
@@ -369,7 +366,10 @@ pub fn check_frames(frames: &[Vec<DVec3>], names: &[String], n: usize, rest_name
     for (i, f) in frames.iter().enumerate() {
         let name = names.get(i).cloned().unwrap_or_else(|| format!("frame {i}"));
         if f.len() != n {
-            return Err(Error::input(name, format!("has {} vertices, but the rest mesh {rest_name} has {n}: frames must share the rest mesh's vertices", f.len())));
+            return Err(Error::input(
+                name,
+                format!("has {} vertices, but the rest mesh {rest_name} has {n}: frames must share the rest mesh's vertices", f.len()),
+            ));
         }
         if let Some(v) = f.iter().position(|p| !p.is_finite()) {
             return Err(Error::input(name, format!("vertex {v} is not finite")));
@@ -698,10 +698,8 @@ pub fn train(
         face_error(&regions.face, &p, frames)
     };
     let floor = |frames: &[Vec<DVec3>]| -> FaceError {
-        let p: Vec<Vec<DVec3>> = frames
-            .par_iter()
-            .map(|fr| regions.displacements_from_boundary(&regions.boundary.iter().map(|&b| fr[b as usize]).collect::<Vec<_>>()))
-            .collect();
+        let p: Vec<Vec<DVec3>> =
+            frames.par_iter().map(|fr| regions.displacements_from_boundary(&regions.boundary.iter().map(|&b| fr[b as usize]).collect::<Vec<_>>())).collect();
         face_error(&regions.face, &p, frames)
     };
     let has_test = !test_frames.is_empty();
@@ -898,7 +896,10 @@ pub fn retarget(src: &Mesh, fitted: &Mesh, fields: &[Vec<DVec3>], params: &Retar
     let t0 = Instant::now();
     let n = src.positions.len();
     if fitted.positions.len() != n {
-        return Err(Error::input("retarget", format!("the fitted model has {} vertices, the source {n}: it must be the source registered (same topology)", fitted.positions.len())));
+        return Err(Error::input(
+            "retarget",
+            format!("the fitted model has {} vertices, the source {n}: it must be the source registered (same topology)", fitted.positions.len()),
+        ));
     }
     if fitted.triangles != src.triangles {
         return Err(Error::input("retarget", "the fitted model's triangles differ from the source's: it must be the source registered (same topology)"));
@@ -1000,7 +1001,10 @@ mod tests {
     #[test]
     fn region_errors_are_clear() {
         let m = grid(12, 12);
-        let mk = |boundary: Vec<u32>, interior: Option<Vec<u32>>| RegionFile { description: None, regions: vec![RegionSpec { name: "r".into(), boundary, interior }] };
+        let mk = |boundary: Vec<u32>, interior: Option<Vec<u32>>| RegionFile {
+            description: None,
+            regions: vec![RegionSpec { name: "r".into(), boundary, interior }],
+        };
         let msg = |f: RegionFile| RegionSet::new(&m, &f, "r.json").unwrap_err().to_string();
         let mut open = square(12, 1, 5, 1, 6);
         open.remove(3);

@@ -159,11 +159,7 @@ pub struct Bvh {
 
 impl std::fmt::Debug for Bvh {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Bvh")
-            .field("triangles", &self.tris.len())
-            .field("node_pairs", &self.pairs.len())
-            .field("bounds", &self.bounds)
-            .finish()
+        f.debug_struct("Bvh").field("triangles", &self.tris.len()).field("node_pairs", &self.pairs.len()).field("bounds", &self.bounds).finish()
     }
 }
 
@@ -207,11 +203,15 @@ fn split(prims: &[Prim], idx: &mut [u32], lo: DVec3, hi: DVec3, clo: DVec3, chi:
             return None;
         }
         // Median split on the longest centroid axis: bounds the depth whatever the input.
-        let axis = if ext.x >= ext.y && ext.x >= ext.z { 0 } else if ext.y >= ext.z { 1 } else { 2 };
+        let axis = if ext.x >= ext.y && ext.x >= ext.z {
+            0
+        } else if ext.y >= ext.z {
+            1
+        } else {
+            2
+        };
         let mid = n / 2;
-        idx.select_nth_unstable_by(mid, |&a, &b| {
-            prims[a as usize].c[axis].total_cmp(&prims[b as usize].c[axis]).then(a.cmp(&b))
-        });
+        idx.select_nth_unstable_by(mid, |&a, &b| prims[a as usize].c[axis].total_cmp(&prims[b as usize].c[axis]).then(a.cmp(&b)));
         return Some(mid);
     }
 
@@ -297,10 +297,7 @@ fn build_rec(prims: &[Prim], idx: &mut [u32], offset: usize, depth: usize) -> BN
         Some(mid) => {
             let (l, r) = idx.split_at_mut(mid);
             let (a, b) = if n > PAR_BUILD {
-                rayon::join(
-                    || build_rec(prims, l, offset, depth + 1),
-                    || build_rec(prims, r, offset + mid, depth + 1),
-                )
+                rayon::join(|| build_rec(prims, l, offset, depth + 1), || build_rec(prims, r, offset + mid, depth + 1))
             } else {
                 (build_rec(prims, l, offset, depth + 1), build_rec(prims, r, offset + mid, depth + 1))
             };
@@ -328,11 +325,7 @@ fn f32_up(x: f64) -> f32 {
 fn make_node(lo: DVec3, hi: DVec3, pad: f64, index: u32, count: u32) -> Node {
     let lo = lo - DVec3::splat(pad);
     let hi = hi + DVec3::splat(pad);
-    Node {
-        bb: [[f32_down(lo.x), f32_down(lo.y), f32_down(lo.z)], [f32_up(hi.x), f32_up(hi.y), f32_up(hi.z)]],
-        index,
-        count,
-    }
+    Node { bb: [[f32_down(lo.x), f32_down(lo.y), f32_down(lo.z)], [f32_up(hi.x), f32_up(hi.y), f32_up(hi.z)]], index, count }
 }
 
 /// Writes `b` into node `slot`, allocating child pairs depth-first. Returns the subtree depth.
@@ -484,7 +477,13 @@ struct RayPre {
 impl RayPre {
     fn new(org: DVec3, dir: DVec3) -> RayPre {
         let ad = dir.abs();
-        let kz = if ad.x >= ad.y && ad.x >= ad.z { 0 } else if ad.y >= ad.z { 1 } else { 2 };
+        let kz = if ad.x >= ad.y && ad.x >= ad.z {
+            0
+        } else if ad.y >= ad.z {
+            1
+        } else {
+            2
+        };
         let mut kx = (kz + 1) % 3;
         let mut ky = (kx + 1) % 3;
         if dir[kz] < 0.0 {
@@ -576,12 +575,7 @@ fn spread3(x: u64) -> u64 {
 /// `points` (one per query, `n` of them) and a large batch, the queries run in Morton order of
 /// their points within `bounds`, so that consecutive queries on a thread touch the same nodes
 /// and triangles (2–3× faster for incoherent input); each result is unchanged by the order.
-fn run_batch<T: Send + Sync + Copy>(
-    n: usize,
-    points: impl Fn(usize) -> DVec3 + Sync,
-    bounds: Aabb,
-    f: impl Fn(usize) -> Option<T> + Sync,
-) -> Vec<Option<T>> {
+fn run_batch<T: Send + Sync + Copy>(n: usize, points: impl Fn(usize) -> DVec3 + Sync, bounds: Aabb, f: impl Fn(usize) -> Option<T> + Sync) -> Vec<Option<T>> {
     if n < BATCH_SORT_MIN || n > u32::MAX as usize {
         return (0..n).into_par_iter().with_min_len(64).map(&f).collect();
     }
@@ -629,11 +623,8 @@ impl Bvh {
         if corners.is_empty() {
             return Bvh { pairs: Vec::new(), tris: Vec::new(), ids: Vec::new(), bounds: Aabb::EMPTY };
         }
-        let prims: Vec<Prim> = corners
-            .par_iter()
-            .with_min_len(4096)
-            .map(|&[a, b, c]| Prim { lo: a.min(b).min(c), hi: a.max(b).max(c), c: (a + b + c) / 3.0 })
-            .collect();
+        let prims: Vec<Prim> =
+            corners.par_iter().with_min_len(4096).map(|&[a, b, c]| Prim { lo: a.min(b).min(c), hi: a.max(b).max(c), c: (a + b + c) / 3.0 }).collect();
         let mut bounds = Aabb::EMPTY;
         for p in &prims {
             bounds = bounds.union(Aabb { min: p.lo, max: p.hi });
@@ -728,12 +719,7 @@ impl Bvh {
             }
             loop {
                 if sp == 0 {
-                    return (best_tri != u32::MAX).then(|| ClosestPoint {
-                        point: best_q,
-                        triangle: best_tri,
-                        barycentric: best_w,
-                        distance: best_d2.sqrt(),
-                    });
+                    return (best_tri != u32::MAX).then(|| ClosestPoint { point: best_q, triangle: best_tri, barycentric: best_w, distance: best_d2.sqrt() });
                 }
                 sp -= 1;
                 let (n, d) = stack[sp];
@@ -767,13 +753,7 @@ impl Bvh {
     /// [`Bvh::line_hit`] keeping only hits that `accept(triangle, t)` approves: the nearest
     /// accepted hit (e.g. reject triangles whose normal disagrees with the query's). `accept` is
     /// called only for hits that would improve the current best, in no specified order.
-    pub fn line_hit_filtered(
-        &self,
-        origin: DVec3,
-        dir: DVec3,
-        max_t: f64,
-        accept: impl Fn(u32, f64) -> bool,
-    ) -> Option<RayHit> {
+    pub fn line_hit_filtered(&self, origin: DVec3, dir: DVec3, max_t: f64, accept: impl Fn(u32, f64) -> bool) -> Option<RayHit> {
         self.cast::<true, _>(origin, dir, -max_t, max_t, &accept)
     }
 
@@ -787,30 +767,15 @@ impl Bvh {
 
     /// [`Bvh::line_hit_filtered`] for every query; `accept(query, triangle, t)` gets the query's
     /// index. Parallel, order preserved. Panics if the slices differ in length.
-    pub fn line_hits_filtered(
-        &self,
-        origins: &[DVec3],
-        dirs: &[DVec3],
-        max_t: f64,
-        accept: impl Fn(usize, u32, f64) -> bool + Sync,
-    ) -> Vec<Option<RayHit>> {
+    pub fn line_hits_filtered(&self, origins: &[DVec3], dirs: &[DVec3], max_t: f64, accept: impl Fn(usize, u32, f64) -> bool + Sync) -> Vec<Option<RayHit>> {
         assert_eq!(origins.len(), dirs.len(), "line_hits_filtered: origins and dirs differ in length");
-        run_batch(origins.len(), |i| origins[i], self.bounds, |q| {
-            self.cast::<true, _>(origins[q], dirs[q], -max_t, max_t, &|f, t| accept(q, f, t))
-        })
+        run_batch(origins.len(), |i| origins[i], self.bounds, |q| self.cast::<true, _>(origins[q], dirs[q], -max_t, max_t, &|f, t| accept(q, f, t)))
     }
 
     /// Ray (`LINE = false`: key `t`, `t ∈ [lo, hi]`) or line (`LINE = true`: key `|t|`,
     /// `|t| ≤ hi`, `lo = −hi`) traversal, nearest accepted hit.
     #[inline(always)]
-    fn cast<const LINE: bool, F: Fn(u32, f64) -> bool>(
-        &self,
-        org: DVec3,
-        dir: DVec3,
-        lo: f64,
-        hi: f64,
-        accept: &F,
-    ) -> Option<RayHit> {
+    fn cast<const LINE: bool, F: Fn(u32, f64) -> bool>(&self, org: DVec3, dir: DVec3, lo: f64, hi: f64, accept: &F) -> Option<RayHit> {
         if self.tris.is_empty() || !org.is_finite() || !dir.is_finite() || dir == DVec3::ZERO || !(lo <= hi) {
             return None;
         }
@@ -1130,17 +1095,43 @@ mod tests {
     fn icosphere(levels: usize) -> (Vec<DVec3>, Vec<[u32; 3]>) {
         let t = (1.0 + 5f64.sqrt()) / 2.0;
         let mut pos: Vec<DVec3> = [
-            (-1.0, t, 0.0), (1.0, t, 0.0), (-1.0, -t, 0.0), (1.0, -t, 0.0),
-            (0.0, -1.0, t), (0.0, 1.0, t), (0.0, -1.0, -t), (0.0, 1.0, -t),
-            (t, 0.0, -1.0), (t, 0.0, 1.0), (-t, 0.0, -1.0), (-t, 0.0, 1.0),
+            (-1.0, t, 0.0),
+            (1.0, t, 0.0),
+            (-1.0, -t, 0.0),
+            (1.0, -t, 0.0),
+            (0.0, -1.0, t),
+            (0.0, 1.0, t),
+            (0.0, -1.0, -t),
+            (0.0, 1.0, -t),
+            (t, 0.0, -1.0),
+            (t, 0.0, 1.0),
+            (-t, 0.0, -1.0),
+            (-t, 0.0, 1.0),
         ]
         .iter()
         .map(|&(x, y, z)| DVec3::new(x, y, z).normalize())
         .collect();
         let mut tri: Vec<[u32; 3]> = vec![
-            [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2],
-            [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5],
-            [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1],
+            [0, 11, 5],
+            [0, 5, 1],
+            [0, 1, 7],
+            [0, 7, 10],
+            [0, 10, 11],
+            [1, 5, 9],
+            [5, 11, 4],
+            [11, 10, 2],
+            [10, 7, 6],
+            [7, 1, 8],
+            [3, 9, 4],
+            [3, 4, 2],
+            [3, 2, 6],
+            [3, 6, 8],
+            [3, 8, 9],
+            [4, 9, 5],
+            [2, 4, 11],
+            [6, 2, 10],
+            [8, 6, 7],
+            [9, 8, 1],
         ];
         for _ in 0..levels {
             let mut mid = std::collections::HashMap::new();
@@ -1170,8 +1161,8 @@ mod tests {
             let a = c + s * random_dir(rng);
             let b = c + s * random_dir(rng);
             let d = match rng.random_range(0..20) {
-                0 => a,                           // repeated corner
-                1 => a + 0.37 * (b - a),          // collinear
+                0 => a,                  // repeated corner
+                1 => a + 0.37 * (b - a), // collinear
                 _ => c + s * random_dir(rng),
             };
             let k = pos.len() as u32;

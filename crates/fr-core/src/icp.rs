@@ -21,9 +21,9 @@ use glam::DVec3;
 use rayon::prelude::*;
 use serde::Serialize;
 
+use crate::Result;
 use crate::rigid::{self, Similarity};
 use crate::spatial::PointTree;
-use crate::Result;
 
 /// ICP parameters. Lengths are relative to the target's bounding-box diagonal D.
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
@@ -278,7 +278,13 @@ mod tests {
                 scale: 1.0,
             };
             let source: Vec<DVec3> = target.iter().map(|&q| truth.inverse().apply(q)).collect();
-            let r = icp(Cloud::new(&source), IcpTarget::new(&tree), Similarity::IDENTITY, &IcpParams { max_iterations: 500, transformation_epsilon: 1e-10, fitness_epsilon: 0.0, ..Default::default() }).unwrap();
+            let r = icp(
+                Cloud::new(&source),
+                IcpTarget::new(&tree),
+                Similarity::IDENTITY,
+                &IcpParams { max_iterations: 500, transformation_epsilon: 1e-10, fitness_epsilon: 0.0, ..Default::default() },
+            )
+            .unwrap();
             assert!(r.rmse_abs < 1e-6, "rmse {} after {} its ({:?})", r.rmse_abs, r.iterations, r.stop_reason);
             assert!((r.target_from_source.translation - truth.translation).length() < 1e-5);
             assert_eq!(r.fitness, 1.0);

@@ -59,10 +59,7 @@ pub fn validate_source(landmarks: &[SourceLandmark], mesh: &Mesh, what: &str) ->
             return Err(Error::landmarks(what, format!("landmark name {:?} appears twice", l.name)));
         }
         if let Some(j) = verts.insert(l.vertex, i) {
-            return Err(Error::landmarks(
-                what,
-                format!("landmarks {:?} and {:?} are the same vertex {}", landmarks[j].name, l.name, l.vertex),
-            ));
+            return Err(Error::landmarks(what, format!("landmarks {:?} and {:?} are the same vertex {}", landmarks[j].name, l.name, l.vertex)));
         }
     }
     Ok(())
@@ -189,9 +186,7 @@ pub fn search(
                 regions.push(RegionStep { radius_abs: radius, vertices: n_region, icp: res });
             }
             let moved = t.apply(p);
-            let hit = bvh
-                .closest_point(moved, f64::INFINITY)
-                .ok_or_else(|| Error::mesh("target", "no triangles to snap landmarks to"))?;
+            let hit = bvh.closest_point(moved, f64::INFINITY).ok_or_else(|| Error::mesh("target", "no triangles to snap landmarks to"))?;
             let (fitness, rmse) = regions.last().map_or((0.0, f64::INFINITY), |s| (s.icp.fitness, s.icp.rmse_abs));
             let rel = rmse / (0.01 * face);
             Ok(LandmarkMatch {

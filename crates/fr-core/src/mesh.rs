@@ -217,10 +217,7 @@ impl Mesh {
         }
         if let Some(uv) = &self.uv {
             if uv.triangles.len() != self.triangles.len() {
-                return Err(Error::mesh(
-                    what,
-                    format!("{} UV triangles for {} triangles", uv.triangles.len(), self.triangles.len()),
-                ));
+                return Err(Error::mesh(what, format!("{} UV triangles for {} triangles", uv.triangles.len(), self.triangles.len())));
             }
             let m = uv.coords.len() as u64;
             for (f, t) in uv.triangles.iter().enumerate() {
@@ -245,10 +242,7 @@ mod tests {
     use super::*;
 
     fn tetra() -> Mesh {
-        Mesh::new(
-            vec![DVec3::ZERO, DVec3::X, DVec3::Y, DVec3::Z],
-            vec![[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]],
-        )
+        Mesh::new(vec![DVec3::ZERO, DVec3::X, DVec3::Y, DVec3::Z], vec![[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
     }
 
     #[test]

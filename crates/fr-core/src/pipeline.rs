@@ -281,11 +281,8 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
         align::automatic(source, &align::AlignTarget { mesh: target, tree: &tree, normals: &target_normals, border: &border }, &params.align)?
     } else {
         let what = names.target_landmarks.clone().unwrap_or_default();
-        let (s, d): (Vec<DVec3>, Vec<DVec3>) = input
-            .source_landmarks
-            .iter()
-            .filter_map(|l| given.get(l.name.as_str()).map(|t| (source.positions[l.vertex as usize], t.point())))
-            .unzip();
+        let (s, d): (Vec<DVec3>, Vec<DVec3>) =
+            input.source_landmarks.iter().filter_map(|l| given.get(l.name.as_str()).map(|t| (source.positions[l.vertex as usize], t.point()))).unzip();
         let init = align::from_landmarks(&s, &d, &what)?;
         let src_normals = source.vertex_normals();
         let r = icp::icp(
@@ -294,7 +291,15 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
             init,
             &params.alignment_icp,
         )?;
-        Alignment { target_from_source: r.target_from_source, method: "landmarks", hypotheses: 1, score: r.fitness, runner_up_score: 0.0, icp: Some(r), stage_seconds: [0.0, 0.0] }
+        Alignment {
+            target_from_source: r.target_from_source,
+            method: "landmarks",
+            hypotheses: 1,
+            score: r.fitness,
+            runner_up_score: 0.0,
+            icp: Some(r),
+            stage_seconds: [0.0, 0.0],
+        }
     };
     clock.stop("alignment");
 
@@ -344,8 +349,7 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
         };
         if pass + 1 < passes {
             let err = metrics::surface_error(&positions, &bvh, &target.triangles, &border, params.face_gate, diag);
-            let (s, d): (Vec<DVec3>, Vec<DVec3>) =
-                (0..positions.len()).filter(|&i| err.face_area[i]).map(|i| (source.positions[i], positions[i])).unzip();
+            let (s, d): (Vec<DVec3>, Vec<DVec3>) = (0..positions.len()).filter(|&i| err.face_area[i]).map(|i| (source.positions[i], positions[i])).unzip();
             if let Ok(t) = crate::rigid::umeyama(&s, &d, None) {
                 pass_reports.push(PassReport { target_from_source, seed_surface_error: seed_err.stats, surface_error: err.stats });
                 target_from_source = t;
@@ -364,7 +368,12 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
             m.target.clone()
         } else {
             match bvh.closest_point(p, f64::INFINITY) {
-                Some(h) => TargetLandmark { name: m.name.clone(), position: h.point.to_array(), triangle: Some(h.triangle), barycentric: Some(h.barycentric.to_array()) },
+                Some(h) => TargetLandmark {
+                    name: m.name.clone(),
+                    position: h.point.to_array(),
+                    triangle: Some(h.triangle),
+                    barycentric: Some(h.barycentric.to_array()),
+                },
                 None => m.target.clone(),
             }
         });
@@ -412,7 +421,6 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
         report,
     })
 }
-
 
 /// One match per source landmark, in the source's order: given positions where the user gave
 /// them (snapped distance reported), searched matches for the rest.

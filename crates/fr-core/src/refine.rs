@@ -133,7 +133,17 @@ fn pair(x: DVec3, n: DVec3, target: &RefineTarget, gate_abs: f64, cos_min: f64, 
 }
 
 fn tally(kind: &'static str, regularization: Option<f64>, pairs: &[Pair]) -> RefineStage {
-    let mut s = RefineStage { kind, regularization, candidates: pairs.len(), accepted: 0, rejected_distance: 0, rejected_normal: 0, rejected_border: 0, rmse_abs: 0.0, kept_against_folds: 0 };
+    let mut s = RefineStage {
+        kind,
+        regularization,
+        candidates: pairs.len(),
+        accepted: 0,
+        rejected_distance: 0,
+        rejected_normal: 0,
+        rejected_border: 0,
+        rmse_abs: 0.0,
+        kept_against_folds: 0,
+    };
     let mut sq = 0.0;
     for p in pairs {
         match p {
@@ -161,10 +171,8 @@ fn undo_folds(mesh: &Mesh, before: &[DVec3], after: &mut [DVec3]) -> usize {
     };
     let mut reverted = vec![false; after.len()];
     for _ in 0..8 {
-        let flipped: Vec<usize> = (0..mesh.triangles.len())
-            .into_par_iter()
-            .filter(|&f| normal(after, &mesh.triangles[f]).dot(normal(before, &mesh.triangles[f])) < 0.5)
-            .collect();
+        let flipped: Vec<usize> =
+            (0..mesh.triangles.len()).into_par_iter().filter(|&f| normal(after, &mesh.triangles[f]).dot(normal(before, &mesh.triangles[f])) < 0.5).collect();
         if flipped.is_empty() {
             break;
         }
@@ -189,16 +197,11 @@ pub fn refine(source: &Mesh, fitted: &[DVec3], landmarks: &[(u32, DVec3)], targe
     let mut last_tps = None;
 
     let is_landmark: std::collections::HashSet<u32> = landmarks.iter().map(|l| l.0).collect();
-    let controls: Vec<u32> = farthest_point_sample(&source.positions, params.control_points)
-        .into_iter()
-        .filter(|c| !is_landmark.contains(c))
-        .collect();
+    let controls: Vec<u32> = farthest_point_sample(&source.positions, params.control_points).into_iter().filter(|c| !is_landmark.contains(c)).collect();
     for &lambda in &params.regularization {
         let normals = source.vertex_normals_at(&x);
-        let pairs: Vec<Pair> = controls
-            .par_iter()
-            .map(|&c| pair(x[c as usize], normals[c as usize], target, params.max_distance * diag, cos_min, params.reject_border))
-            .collect();
+        let pairs: Vec<Pair> =
+            controls.par_iter().map(|&c| pair(x[c as usize], normals[c as usize], target, params.max_distance * diag, cos_min, params.reject_border)).collect();
         stages.push(tally("tps", Some(lambda), &pairs));
         let mut src = Vec::with_capacity(landmarks.len() + controls.len());
         let mut dst = Vec::with_capacity(src.capacity());
@@ -222,11 +225,8 @@ pub fn refine(source: &Mesh, fitted: &[DVec3], landmarks: &[(u32, DVec3)], targe
     for pass in 0..params.projection_passes {
         let last = pass + 1 == params.projection_passes;
         let normals = source.vertex_normals_at(&x);
-        let pairs: Vec<Pair> = x
-            .par_iter()
-            .zip(&normals)
-            .map(|(&p, &n)| pair(p, n, target, params.projection_max_distance * diag, cos_min, params.reject_border))
-            .collect();
+        let pairs: Vec<Pair> =
+            x.par_iter().zip(&normals).map(|(&p, &n)| pair(p, n, target, params.projection_max_distance * diag, cos_min, params.reject_border)).collect();
         stages.push(tally("projection", None, &pairs));
         let mut valid: Vec<bool> = pairs.iter().map(|p| matches!(p, Pair::Ok(..))).collect();
         let mut off: Vec<DVec3> = pairs.iter().zip(&x).map(|(p, &xi)| if let Pair::Ok(q, _) = p { *q - xi } else { DVec3::ZERO }).collect();

@@ -50,11 +50,7 @@ impl Similarity {
 
     /// `self ∘ other`: first `other`, then `self`.
     pub fn then_after(&self, other: &Similarity) -> Similarity {
-        Similarity {
-            rotation: self.rotation * other.rotation,
-            translation: self.apply(other.translation),
-            scale: self.scale * other.scale,
-        }
+        Similarity { rotation: self.rotation * other.rotation, translation: self.apply(other.translation), scale: self.scale * other.scale }
     }
 
     /// The inverse transform.
@@ -136,11 +132,8 @@ fn fit(src: &[DVec3], dst: &[DVec3], weights: Option<&[f64]>, with_scale: bool) 
     if !(scale > 0.0) || !scale.is_finite() {
         return Err(Error::numerical("rigid fit", "degenerate correspondences (non-positive scale)"));
     }
-    let rotation = DMat3::from_cols(
-        DVec3::new(r[(0, 0)], r[(1, 0)], r[(2, 0)]),
-        DVec3::new(r[(0, 1)], r[(1, 1)], r[(2, 1)]),
-        DVec3::new(r[(0, 2)], r[(1, 2)], r[(2, 2)]),
-    );
+    let rotation =
+        DMat3::from_cols(DVec3::new(r[(0, 0)], r[(1, 0)], r[(2, 0)]), DVec3::new(r[(0, 1)], r[(1, 1)], r[(2, 1)]), DVec3::new(r[(0, 2)], r[(1, 2)], r[(2, 2)]));
     Ok(Similarity { rotation, translation: cq - scale * (rotation * cp), scale })
 }
 

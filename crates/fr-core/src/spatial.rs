@@ -49,13 +49,7 @@ impl PointTree {
     /// Indices of all points within `radius_abs` of `p` (unsorted).
     pub fn within(&self, p: DVec3, radius_abs: f64) -> Vec<u32> {
         let Some(tree) = &self.tree else { return Vec::new() };
-        tree.query(&p.to_array())
-            .within::<SquaredEuclidean<f64>>(radius_abs * radius_abs)
-            .unsorted()
-            .execute()
-            .into_iter()
-            .map(|r| r.item)
-            .collect()
+        tree.query(&p.to_array()).within::<SquaredEuclidean<f64>>(radius_abs * radius_abs).unsorted().execute().into_iter().map(|r| r.item).collect()
     }
 }
 

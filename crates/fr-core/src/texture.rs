@@ -50,9 +50,9 @@ use serde::{Deserialize, Serialize};
 use crate::bvh::{Bvh, RayHit};
 use crate::mesh::UvChannel;
 
+use crate::{Error, Mesh, Result};
 /// The RGBA8 image type of textures (the `image` crate's), re-exported for callers.
 pub use image::RgbaImage;
-use crate::{Error, Mesh, Result};
 
 /// Largest output texture side accepted by [`synthesize_texture`], in pixels.
 pub const MAX_TEXTURE_SIZE: u32 = 16384;
@@ -139,14 +139,7 @@ pub struct TextureParams {
 
 impl Default for TextureParams {
     fn default() -> Self {
-        TextureParams {
-            width: 2048,
-            height: 2048,
-            padding: 16,
-            cast: CastParams::default(),
-            fallback_to_source: true,
-            island_aware_sampling: true,
-        }
+        TextureParams { width: 2048, height: 2048, padding: 16, cast: CastParams::default(), fallback_to_source: true, island_aware_sampling: true }
     }
 }
 
@@ -165,7 +158,10 @@ impl<'a> TextureTarget<'a> {
     pub fn new(mesh: &'a Mesh, what: &str) -> Result<TextureTarget<'a>> {
         mesh.validate(what)?;
         let Some(uv) = mesh.uv.as_ref() else {
-            return Err(Error::mesh(what, "the target has no texture coordinates (OBJ `vt` / glTF TEXCOORD_0 / PLY u v), so its texture cannot be transferred"));
+            return Err(Error::mesh(
+                what,
+                "the target has no texture coordinates (OBJ `vt` / glTF TEXCOORD_0 / PLY u v), so its texture cannot be transferred",
+            ));
         };
         if uv.coords.is_empty() {
             return Err(Error::mesh(what, "the target has an empty texture-coordinate channel"));
@@ -228,11 +224,7 @@ struct Cast {
 
 impl Cast {
     fn new(p: &CastParams, diagonal: f64) -> Cast {
-        Cast {
-            max_t: p.max_distance_for(diagonal),
-            cos_min: p.max_normal_angle.map(f64::cos),
-            closest_abs: p.closest_fallback.map(|c| c * diagonal),
-        }
+        Cast { max_t: p.max_distance_for(diagonal), cos_min: p.max_normal_angle.map(f64::cos), closest_abs: p.closest_fallback.map(|c| c * diagonal) }
     }
 }
 
@@ -298,15 +290,7 @@ pub fn transfer_vertex_uvs(fitted: &Mesh, target: &TextureTarget, params: &CastP
     let face_area: Vec<bool> = hits.iter().map(Option::is_some).collect();
     let n_hit = face_area.iter().filter(|&&b| b).count();
     let n = fitted.positions.len().max(1) as f64;
-    Ok(VertexUvs {
-        uv,
-        face_area,
-        hits,
-        closest,
-        hit_rate: n_hit as f64 / n,
-        line_hit_rate: n_line as f64 / n,
-        seconds: t0.elapsed().as_secs_f64(),
-    })
+    Ok(VertexUvs { uv, face_area, hits, closest, hit_rate: n_hit as f64 / n, line_hit_rate: n_line as f64 / n, seconds: t0.elapsed().as_secs_f64() })
 }
 
 /// What became of a texel of a synthesized texture.
@@ -705,11 +689,7 @@ fn nearest_seed(seed: &[bool], w: usize, h: usize) -> Vec<(u32, u64)> {
         let cur = &mut cur[..w];
         let prev = if y > 0 { Some(&prev[(y - 1) * w..]) } else { None };
         for x in 0..w {
-            cur[x] = if seed[y * w + x] {
-                y as u32
-            } else {
-                prev.map_or(NONE, |p| p[x])
-            };
+            cur[x] = if seed[y * w + x] { y as u32 } else { prev.map_or(NONE, |p| p[x]) };
         }
     }
     for y in (0..h.saturating_sub(1)).rev() {
@@ -787,10 +767,8 @@ mod tests {
 
     /// A unit quad in z = 0 facing +z, UVs = xy.
     fn quad(z: f64, uv_scale: f64) -> Mesh {
-        let mut m = Mesh::new(
-            vec![DVec3::new(0.0, 0.0, z), DVec3::new(1.0, 0.0, z), DVec3::new(1.0, 1.0, z), DVec3::new(0.0, 1.0, z)],
-            vec![[0, 1, 2], [0, 2, 3]],
-        );
+        let mut m =
+            Mesh::new(vec![DVec3::new(0.0, 0.0, z), DVec3::new(1.0, 0.0, z), DVec3::new(1.0, 1.0, z), DVec3::new(0.0, 1.0, z)], vec![[0, 1, 2], [0, 2, 3]]);
         m.uv = Some(UvChannel {
             coords: vec![DVec2::new(0.0, 0.0), DVec2::new(uv_scale, 0.0), DVec2::new(uv_scale, uv_scale), DVec2::new(0.0, uv_scale)],
             triangles: vec![[0, 1, 2], [0, 2, 3]],

@@ -266,7 +266,13 @@ impl ViewerApp {
         self.print_layout(rect, ui.ctx().pixels_per_point());
         let Some(scene) = self.scene.as_ref() else { return };
         let Some(gfx) = self.gfx.as_mut() else {
-            ui.painter().text(rect.center(), egui::Align2::CENTER_CENTER, "No GPU renderer (eframe is not running on wgpu)", egui::FontId::proportional(16.0), Color32::GRAY);
+            ui.painter().text(
+                rect.center(),
+                egui::Align2::CENTER_CENTER,
+                "No GPU renderer (eframe is not running on wgpu)",
+                egui::FontId::proportional(16.0),
+                Color32::GRAY,
+            );
             return;
         };
         let ppp = ui.ctx().pixels_per_point();
@@ -289,7 +295,13 @@ impl ViewerApp {
         }
         if !gfx.renderer.too_large.is_empty() {
             let names: Vec<&str> = gfx.renderer.too_large.iter().map(|l| l.label()).collect();
-            ui.painter().text(rect.left_top() + egui::vec2(8.0, 8.0), egui::Align2::LEFT_TOP, format!("Too large for the GPU's buffers, not drawn: {}", names.join(", ")), egui::FontId::proportional(14.0), Color32::from_rgb(255, 90, 80));
+            ui.painter().text(
+                rect.left_top() + egui::vec2(8.0, 8.0),
+                egui::Align2::LEFT_TOP,
+                format!("Too large for the GPU's buffers, not drawn: {}", names.join(", ")),
+                egui::FontId::proportional(14.0),
+                Color32::from_rgb(255, 90, 80),
+            );
         }
         // Landmark name on hover.
         if scene.view.landmarks

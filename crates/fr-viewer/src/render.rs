@@ -216,7 +216,8 @@ fn upload(device: &wgpu::Device, vertices: &[Vertex], triangles: &[u32], edges: 
 impl SceneRenderer {
     /// Creates the pipelines (no scene uploaded yet).
     pub fn new(device: &wgpu::Device) -> SceneRenderer {
-        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some("fr-viewer mesh shader"), source: wgpu::ShaderSource::Wgsl(SHADER.into()) });
+        let shader =
+            device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some("fr-viewer mesh shader"), source: wgpu::ShaderSource::Wgsl(SHADER.into()) });
         let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
             label: Some("uniforms"),
             entries: &[wgpu::BindGroupLayoutEntry {
@@ -226,7 +227,8 @@ impl SceneRenderer {
                 count: None,
             }],
         });
-        let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor { label: Some("mesh"), bind_group_layouts: &[Some(&layout)], immediate_size: 0 });
+        let pl =
+            device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor { label: Some("mesh"), bind_group_layouts: &[Some(&layout)], immediate_size: 0 });
         let attrs = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x4];
         let make = |topology, depth_write: bool, label: &str| {
             device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
@@ -236,7 +238,11 @@ impl SceneRenderer {
                     module: &shader,
                     entry_point: Some("vs"),
                     compilation_options: Default::default(),
-                    buffers: &[Some(wgpu::VertexBufferLayout { array_stride: std::mem::size_of::<Vertex>() as u64, step_mode: wgpu::VertexStepMode::Vertex, attributes: &attrs })],
+                    buffers: &[Some(wgpu::VertexBufferLayout {
+                        array_stride: std::mem::size_of::<Vertex>() as u64,
+                        step_mode: wgpu::VertexStepMode::Vertex,
+                        attributes: &attrs,
+                    })],
                 },
                 primitive: wgpu::PrimitiveState { topology, cull_mode: None, ..Default::default() },
                 depth_stencil: Some(wgpu::DepthStencilState {
@@ -251,7 +257,11 @@ impl SceneRenderer {
                     module: &shader,
                     entry_point: Some("fs"),
                     compilation_options: Default::default(),
-                    targets: &[Some(wgpu::ColorTargetState { format: COLOR_FORMAT, blend: Some(wgpu::BlendState::ALPHA_BLENDING), write_mask: wgpu::ColorWrites::ALL })],
+                    targets: &[Some(wgpu::ColorTargetState {
+                        format: COLOR_FORMAT,
+                        blend: Some(wgpu::BlendState::ALPHA_BLENDING),
+                        write_mask: wgpu::ColorWrites::ALL,
+                    })],
                 }),
                 multiview_mask: None,
                 cache: None,
@@ -332,7 +342,11 @@ impl SceneRenderer {
                 view_formats: &[],
             })
         };
-        let c = tex(COLOR_FORMAT, wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_SRC, "fr-viewer colour");
+        let c = tex(
+            COLOR_FORMAT,
+            wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_SRC,
+            "fr-viewer colour",
+        );
         let d = tex(DEPTH_FORMAT, wgpu::TextureUsages::RENDER_ATTACHMENT, "fr-viewer depth");
         let cv = c.create_view(&Default::default());
         let dv = d.create_view(&Default::default());

@@ -210,10 +210,7 @@ impl RegistrationFiles {
         }
         let report_path = dir.join("report.json");
         if !report_path.is_file() {
-            return Err(format!(
-                "{} is not a registration folder: it has no report.json (open the --out folder of `fr register`)",
-                dir.display()
-            ));
+            return Err(format!("{} is not a registration folder: it has no report.json (open the --out folder of `fr register`)", dir.display()));
         }
         let report: Value = fr_core::io::read_json(&report_path).map_err(|e| e.to_string())?;
         if report["command"].as_str().is_some_and(|c| c != "register") {
@@ -339,7 +336,8 @@ impl Scene {
             .map(|t| (t, target_bvh.closest_point(t.point(), f64::INFINITY).map_or(f64::INFINITY, |h| h.distance)))
             .filter(|(_, d)| d.is_nan() || *d > MAX_LANDMARK_OFF_SURFACE * diag)
             .collect();
-        let describe = |(t, d): &(&TargetLandmark, f64)| format!("`{}` lies {:.3} ({:.1} % of the target's diagonal) off the surface", t.name, d, 100.0 * d / diag);
+        let describe =
+            |(t, d): &(&TargetLandmark, f64)| format!("`{}` lies {:.3} ({:.1} % of the target's diagonal) off the surface", t.name, d, 100.0 * d / diag);
         let mut warnings = Vec::new();
         if 2 * off.len() > target_landmarks.len() {
             return Err(format!(
@@ -401,12 +399,7 @@ impl Scene {
     /// dense refinement's detail is kept and the mesh follows the landmarks live.
     pub fn rewarp(&mut self) -> Result<(), String> {
         let now = self.landmark_warp()?;
-        self.fitted.positions = self
-            .fitted_loaded
-            .iter()
-            .zip(now.iter().zip(&self.tps_loaded))
-            .map(|(&f, (&n, &l))| f + (n - l))
-            .collect();
+        self.fitted.positions = self.fitted_loaded.iter().zip(now.iter().zip(&self.tps_loaded)).map(|(&f, (&n, &l))| f + (n - l)).collect();
         self.geometry_version += 1;
         Ok(())
     }

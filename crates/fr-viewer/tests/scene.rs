@@ -138,7 +138,8 @@ fn loads_a_pipeline_registration_of_the_bundled_case() {
     // Only the landmarks that lie on the scan (the others are in removed regions).
     let all = fr_core::io::read_target_landmarks(case.join("target_landmarks.json")).unwrap();
     let raw: serde_json::Value = fr_core::io::read_json(case.join("target_landmarks.json")).unwrap();
-    let tl: Vec<_> = all.into_iter().zip(raw["landmarks"].as_array().unwrap()).filter(|(_, r)| r["on_target_surface"].as_bool() != Some(false)).map(|(l, _)| l).collect();
+    let tl: Vec<_> =
+        all.into_iter().zip(raw["landmarks"].as_array().unwrap()).filter(|(_, r)| r["on_target_surface"].as_bool() != Some(false)).map(|(l, _)| l).collect();
     let names = InputNames {
         source: src.display().to_string(),
         source_landmarks: case.join("source_landmarks.json").display().to_string(),
@@ -180,6 +181,10 @@ fn loads_a_pipeline_registration_of_the_bundled_case() {
     updates.sort_by(f64::total_cmp);
     assert!(!updates.is_empty(), "the rays hit the scan");
     let (pick, update) = (picks[picks.len() / 2], updates[updates.len() / 2]);
-    eprintln!("ICT ({} vertices, {} landmarks): pick {pick:.3} ms, TPS re-solve + re-warp {update:.2} ms (medians)", s.source.positions.len(), s.source_landmarks.len());
+    eprintln!(
+        "ICT ({} vertices, {} landmarks): pick {pick:.3} ms, TPS re-solve + re-warp {update:.2} ms (medians)",
+        s.source.positions.len(),
+        s.source_landmarks.len()
+    );
     assert!(update < 200.0 && pick < 50.0);
 }

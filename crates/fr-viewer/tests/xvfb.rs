@@ -42,7 +42,14 @@ fn drag_a_landmark_in_the_real_window_and_save() {
     common::write_small_registration(&d);
     let n = 50 + std::process::id() % 40;
     let display = format!(":{n}");
-    let _xvfb = KillOnDrop(Command::new("Xvfb").args([display.as_str(), "-screen", "0", "1400x900x24", "-nolisten", "tcp"]).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("start Xvfb"));
+    let _xvfb = KillOnDrop(
+        Command::new("Xvfb")
+            .args([display.as_str(), "-screen", "0", "1400x900x24", "-nolisten", "tcp"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("start Xvfb"),
+    );
     let sock = std::path::PathBuf::from(format!("/tmp/.X11-unix/X{n}"));
     let t = Instant::now();
     while !sock.exists() && t.elapsed() < Duration::from_secs(10) {

@@ -66,4 +66,3 @@ pub fn near_surface(mesh: &Mesh, offset: f64, seed: u64) -> (Vec<DVec3>, Vec<DVe
         })
         .unzip()
 }
-

@@ -233,11 +233,7 @@ pub fn read_marker_csv(path: impl AsRef<Path>) -> Result<MarkerTrajectories> {
         prev = Some(f);
         if map.len() != markers.len() {
             let missing: Vec<&str> = (0..markers.len()).filter(|k| !map.contains_key(k)).map(|k| markers[k].as_str()).collect();
-            return Err(Error::parse(
-                path,
-                Some(format!("frame {f}, from line {line_no}")),
-                format!("frame {f} lacks marker(s) {}", missing.join(", ")),
-            ));
+            return Err(Error::parse(path, Some(format!("frame {f}, from line {line_no}")), format!("frame {f} lacks marker(s) {}", missing.join(", "))));
         }
         out.frames.push(f);
         out.positions.push((0..markers.len()).map(|k| map[&k]).collect());
@@ -262,11 +258,8 @@ pub fn write_marker_csv(path: impl AsRef<Path>, traj: &MarkerTrajectories) -> Re
 pub fn read_obj_frames(dir: impl AsRef<Path>, limits: &Limits) -> Result<Vec<(String, Mesh)>> {
     let dir = dir.as_ref();
     let rd = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
-    let mut files: Vec<std::path::PathBuf> = rd
-        .filter_map(|e| e.ok())
-        .map(|e| e.path())
-        .filter(|p| p.is_file() && p.extension().is_some_and(|x| x.eq_ignore_ascii_case("obj")))
-        .collect();
+    let mut files: Vec<std::path::PathBuf> =
+        rd.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_file() && p.extension().is_some_and(|x| x.eq_ignore_ascii_case("obj"))).collect();
     files.sort();
     if files.is_empty() {
         return Err(Error::input(display(dir), "the folder holds no .obj frames"));

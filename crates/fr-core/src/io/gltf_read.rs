@@ -104,9 +104,10 @@ pub(super) fn split_glb<'b>(path: &Path, bytes: &'b [u8]) -> Result<(&'b [u8], O
         let clen = u32_at(offset).unwrap_or(0) as usize;
         let ctype = bytes.get(offset + 4..offset + 8).unwrap_or(&[]);
         let start = offset + 8;
-        let end = start.checked_add(clen).filter(|&e| e <= length).ok_or_else(|| {
-            at(offset, format!("chunk {chunk} declares {clen} bytes, but only {} remain in the file", length - start))
-        })?;
+        let end = start
+            .checked_add(clen)
+            .filter(|&e| e <= length)
+            .ok_or_else(|| at(offset, format!("chunk {chunk} declares {clen} bytes, but only {} remain in the file", length - start)))?;
         let data = bytes.get(start..end).unwrap_or(&[]);
         match ctype {
             b"JSON" if chunk == 0 => json_chunk = Some(data),
@@ -212,11 +213,8 @@ impl<'b> Doc<'b> {
                 Some(m) => (m, true),
                 None => (head, false),
             };
-            let bytes = if b64 {
-                base64_decode(payload).ok_or_else(|| self.err(format!("{what}: invalid base64 in data: URI")))?
-            } else {
-                percent_decode(payload)
-            };
+            let bytes =
+                if b64 { base64_decode(payload).ok_or_else(|| self.err(format!("{what}: invalid base64 in data: URI")))? } else { percent_decode(payload) };
             let mime = mime.split(';').next().filter(|m| !m.is_empty()).map(str::to_string);
             return Ok((mime, bytes));
         }
@@ -230,11 +228,7 @@ impl<'b> Doc<'b> {
 
     /// The bytes of buffer view `index` and its stride.
     fn view(&self, index: usize, what: &str) -> Result<(&[u8], Option<usize>)> {
-        let v = self
-            .root
-            .buffer_views
-            .get(index)
-            .ok_or_else(|| self.err(format!("{what}: buffer view {index} does not exist")))?;
+        let v = self.root.buffer_views.get(index).ok_or_else(|| self.err(format!("{what}: buffer view {index} does not exist")))?;
         let b = v.buffer.value();
         let buf = self.buffers.get(b).ok_or_else(|| self.err(format!("buffer view {index}: buffer {b} does not exist")))?;
         let off = v.byte_offset.map_or(0, |o| o.0);
@@ -242,13 +236,7 @@ impl<'b> Doc<'b> {
         let data = off
             .checked_add(len)
             .and_then(|end| buf.get(usize::try_from(off).ok()?..usize::try_from(end).ok()?))
-            .ok_or_else(|| {
-                self.err(format!(
-                    "buffer view {index} (bytes {off}..{}) lies outside buffer {b} ({} bytes)",
-                    off.saturating_add(len),
-                    buf.len()
-                ))
-            })?;
+            .ok_or_else(|| self.err(format!("buffer view {index} (bytes {off}..{}) lies outside buffer {b} ({} bytes)", off.saturating_add(len), buf.len())))?;
         Ok((data, v.byte_stride.map(|s| s.0)))
     }
 
@@ -256,11 +244,7 @@ impl<'b> Doc<'b> {
     /// `count × dims`. Returns (values, dims). `max_count` bounds the element count; `expect`
     /// is the count it must have, checked before anything is allocated.
     fn accessor(&self, index: usize, what: &str, expect: Option<usize>, max_count: u64) -> Result<(Vec<f64>, usize)> {
-        let acc = self
-            .root
-            .accessors
-            .get(index)
-            .ok_or_else(|| self.err(format!("{what}: accessor {index} does not exist")))?;
+        let acc = self.root.accessors.get(index).ok_or_else(|| self.err(format!("{what}: accessor {index} does not exist")))?;
         let what = format!("{what} (accessor {index})");
         let comp = match acc.component_type {
             Checked::Valid(GenericComponentType(c)) => c,
@@ -299,10 +283,7 @@ impl<'b> Doc<'b> {
             if count > 0 {
                 let need = off + stride as u128 * (count as u128 - 1) + elem as u128;
                 if need > data.len() as u128 {
-                    return Err(self.err(format!(
-                        "{what}: {count} elements need {need} bytes, but its buffer view has {}",
-                        data.len()
-                    )));
+                    return Err(self.err(format!("{what}: {count} elements need {need} bytes, but its buffer view has {}", data.len())));
                 }
                 let off = off as usize;
                 for (i, dst) in out.chunks_exact_mut(dims).enumerate() {
@@ -326,9 +307,7 @@ impl<'b> Doc<'b> {
             let (vdata, _) = self.view(sparse.values.buffer_view.value(), &what)?;
             let ioff = sparse.indices.byte_offset.0 as u128;
             let voff = sparse.values.byte_offset.0 as u128;
-            if ioff + (sc * icomp.size()) as u128 > idata.len() as u128
-                || voff + (sc * elem) as u128 > vdata.len() as u128
-            {
+            if ioff + (sc * icomp.size()) as u128 > idata.len() as u128 || voff + (sc * elem) as u128 > vdata.len() as u128 {
                 return Err(self.err(format!("{what}: sparse indices or values lie outside their buffer views")));
             }
             let (ioff, voff) = (ioff as usize, voff as usize);
@@ -365,11 +344,7 @@ impl<'b> Doc<'b> {
     fn instances(&self) -> Result<Vec<(usize, DMat4, Option<usize>)>> {
         let nodes = &self.root.nodes;
         let roots: Vec<usize> = if let Some(s) = self.root.scene {
-            let scene = self
-                .root
-                .scenes
-                .get(s.value())
-                .ok_or_else(|| self.err(format!("the default scene {} does not exist", s.value())))?;
+            let scene = self.root.scenes.get(s.value()).ok_or_else(|| self.err(format!("the default scene {} does not exist", s.value())))?;
             scene.nodes.iter().map(|n| n.value()).collect()
         } else if let Some(scene) = self.root.scenes.first() {
             scene.nodes.iter().map(|n| n.value()).collect()
@@ -417,10 +392,7 @@ impl<'b> Doc<'b> {
             return Ok(None);
         }
         let what = format!("mesh {mi} primitive {pi}");
-        let pos_index = p
-            .attributes
-            .get(&Checked::Valid(Semantic::Positions))
-            .ok_or_else(|| self.err(format!("{what}: no POSITION attribute")))?;
+        let pos_index = p.attributes.get(&Checked::Valid(Semantic::Positions)).ok_or_else(|| self.err(format!("{what}: no POSITION attribute")))?;
         let pos = self.accessor_exact(pos_index.value(), &format!("{what} POSITION"), 3, None, budget)?;
         let n = pos.len() / 3;
         let positions: Vec<DVec3> = pos.chunks_exact(3).map(|c| DVec3::new(c[0], c[1], c[2])).collect();
@@ -436,10 +408,7 @@ impl<'b> Doc<'b> {
             Some(ia) => {
                 let acc = self.root.accessors.get(ia.value());
                 if let Some(acc) = acc {
-                    let ok = matches!(
-                        acc.component_type,
-                        Checked::Valid(GenericComponentType(ComponentType::U8 | ComponentType::U16 | ComponentType::U32))
-                    );
+                    let ok = matches!(acc.component_type, Checked::Valid(GenericComponentType(ComponentType::U8 | ComponentType::U16 | ComponentType::U32)));
                     if !ok || acc.normalized {
                         return Err(self.err(format!("{what}: indices must be unsigned integers")));
                     }
@@ -610,9 +579,7 @@ impl<'b> Doc<'b> {
                         deltas = vec![vec![DVec3::ZERO; base]; t_here];
                     }
                     Some(t) if t != t_here => {
-                        return Err(self.err(format!(
-                            "mesh {mi} has {t_here} morph targets, another mesh has {t}: cannot combine them"
-                        )));
+                        return Err(self.err(format!("mesh {mi} has {t_here} morph targets, another mesh has {t}: cannot combine them")));
                     }
                     Some(_) => {}
                 }
@@ -688,26 +655,17 @@ impl<'b> Doc<'b> {
                     continue;
                 }
                 let si = ch.sampler.value();
-                let s = anim
-                    .samplers
-                    .get(si)
-                    .ok_or_else(|| self.err(format!("animation {ai}: sampler {si} does not exist")))?;
+                let s = anim.samplers.get(si).ok_or_else(|| self.err(format!("animation {ai}: sampler {si} does not exist")))?;
                 let what = format!("animation {ai}");
                 let times = self.accessor_exact(s.input.value(), &format!("{what} input"), 1, None, max)?;
                 let out = self.accessor_exact(s.output.value(), &format!("{what} output"), 1, None, max)?;
                 let cubic = s.interpolation == Checked::Valid(Interpolation::CubicSpline);
                 let per_frame = if cubic { 3 * n_targets } else { n_targets };
                 if per_frame == 0 || out.len() != times.len() * per_frame {
-                    return Err(self.err(format!(
-                        "{what}: {} output values for {} key times and {n_targets} targets",
-                        out.len(),
-                        times.len()
-                    )));
+                    return Err(self.err(format!("{what}: {} output values for {} key times and {n_targets} targets", out.len(), times.len())));
                 }
-                let weights = out
-                    .chunks_exact(per_frame)
-                    .map(|f| if cubic { f.get(n_targets..2 * n_targets).unwrap_or(&[]).to_vec() } else { f.to_vec() })
-                    .collect();
+                let weights =
+                    out.chunks_exact(per_frame).map(|f| if cubic { f.get(n_targets..2 * n_targets).unwrap_or(&[]).to_vec() } else { f.to_vec() }).collect();
                 let name = anim.name.clone().unwrap_or_else(|| format!("animation_{ai}"));
                 return Ok(Some(MorphAnimation { name, times, weights }));
             }

@@ -209,10 +209,8 @@ fn glb_bytes(path: &Path, mesh: &Mesh, options: &GlbOptions) -> Result<Vec<u8>> 
             if v == DVec3::ZERO { [0.0, 0.0, 1.0] } else { v.as_vec3().normalize_or(glam::Vec3::Z).to_array() }
         })
         .collect();
-    let indices: Vec<u32> = (0..mesh.triangles.len())
-        .flat_map(|f| (0..3).map(move |k| (f, k)))
-        .map(|(f, k)| vertex_of.get(&corner_pair(f, k)).copied().unwrap_or(0))
-        .collect();
+    let indices: Vec<u32> =
+        (0..mesh.triangles.len()).flat_map(|f| (0..3).map(move |k| (f, k))).map(|(f, k)| vertex_of.get(&corner_pair(f, k)).copied().unwrap_or(0)).collect();
 
     let mut b = Builder { root: Root::default(), bin: Vec::new() };
     b.root.asset.generator = Some(format!("fr-core {}", crate::VERSION));
@@ -233,14 +231,7 @@ fn glb_bytes(path: &Path, mesh: &Mesh, options: &GlbOptions) -> Result<Vec<u8>> 
         attributes.insert(Checked::Valid(json::mesh::Semantic::TexCoords(0)), acc);
     }
     let idx_bytes: Vec<u8> = indices.iter().flat_map(|i| i.to_le_bytes()).collect();
-    let idx_acc = b.accessor(
-        &idx_bytes,
-        indices.len(),
-        ComponentType::U32,
-        Type::Scalar,
-        Some(json::buffer::Target::ElementArrayBuffer),
-        None,
-    );
+    let idx_acc = b.accessor(&idx_bytes, indices.len(), ComponentType::U32, Type::Scalar, Some(json::buffer::Target::ElementArrayBuffer), None);
 
     let mut targets = Vec::with_capacity(n_targets);
     for (_, d) in &options.morph_targets {
@@ -265,16 +256,9 @@ fn glb_bytes(path: &Path, mesh: &Mesh, options: &GlbOptions) -> Result<Vec<u8>> 
                 min_filter: Some(Checked::Valid(json::texture::MinFilter::LinearMipmapLinear)),
                 ..Default::default()
             });
-            let texture = b.root.push(json::Texture {
-                name: None,
-                sampler: Some(sampler),
-                source: image,
-                extensions: None,
-                extras: None,
-            });
+            let texture = b.root.push(json::Texture { name: None, sampler: Some(sampler), source: image, extensions: None, extras: None });
             let mut m = json::Material::default();
-            m.pbr_metallic_roughness.base_color_texture =
-                Some(json::texture::Info { index: texture, tex_coord: 0, extensions: None, extras: None });
+            m.pbr_metallic_roughness.base_color_texture = Some(json::texture::Info { index: texture, tex_coord: 0, extensions: None, extras: None });
             m.pbr_metallic_roughness.metallic_factor = json::material::StrengthFactor(0.0);
             Some(b.root.push(m))
         }
@@ -317,12 +301,7 @@ fn glb_bytes(path: &Path, mesh: &Mesh, options: &GlbOptions) -> Result<Vec<u8>> 
             extras: None,
             channels: vec![json::animation::Channel {
                 sampler: Index::new(0),
-                target: json::animation::Target {
-                    extensions: None,
-                    extras: None,
-                    node,
-                    path: Checked::Valid(json::animation::Property::MorphTargetWeights),
-                },
+                target: json::animation::Target { extensions: None, extras: None, node, path: Checked::Valid(json::animation::Property::MorphTargetWeights) },
                 extensions: None,
                 extras: None,
             }],

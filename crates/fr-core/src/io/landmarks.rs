@@ -34,14 +34,9 @@ fn ibug_names(path: &Path, v: &Value, n: usize) -> Result<Vec<String>> {
     match v.get("ibug68_index") {
         None => Ok((0..n).map(|i| format!("ibug_{i:02}")).collect()),
         Some(ix) => {
-            let arr = ix
-                .as_array()
-                .ok_or_else(|| Error::parse(path, Some("ibug68_index".into()), "expected an array of integers"))?;
+            let arr = ix.as_array().ok_or_else(|| Error::parse(path, Some("ibug68_index".into()), "expected an array of integers"))?;
             if arr.len() != n {
-                return Err(Error::landmarks(
-                    display(path),
-                    format!("{} entries in `ibug68_index` but {n} landmarks", arr.len()),
-                ));
+                return Err(Error::landmarks(display(path), format!("{} entries in `ibug68_index` but {n} landmarks", arr.len())));
             }
             arr.iter()
                 .enumerate()
@@ -57,9 +52,7 @@ fn ibug_names(path: &Path, v: &Value, n: usize) -> Result<Vec<String>> {
 
 /// Deserialises `landmarks[i]` one by one, so an error says which entry is wrong.
 fn entries<T: serde::de::DeserializeOwned>(path: &Path, list: &Value) -> Result<Vec<T>> {
-    let arr = list
-        .as_array()
-        .ok_or_else(|| Error::parse(path, Some("landmarks".into()), "expected an array"))?;
+    let arr = list.as_array().ok_or_else(|| Error::parse(path, Some("landmarks".into()), "expected an array"))?;
     arr.iter()
         .enumerate()
         .map(|(i, e)| serde_json::from_value(e.clone()).map_err(|err| Error::parse(path, Some(format!("landmarks[{i}]")), err.to_string())))
@@ -92,9 +85,7 @@ pub fn read_source_landmarks(path: impl AsRef<Path>) -> Result<Vec<SourceLandmar
     let out: Vec<SourceLandmark> = if let Some(list) = v.get("landmarks") {
         entries(path, list)?
     } else if let Some(vi) = v.get("vertex_indices") {
-        let arr = vi
-            .as_array()
-            .ok_or_else(|| Error::parse(path, Some("vertex_indices".into()), "expected an array of vertex ids"))?;
+        let arr = vi.as_array().ok_or_else(|| Error::parse(path, Some("vertex_indices".into()), "expected an array of vertex ids"))?;
         let names = ibug_names(path, &v, arr.len())?;
         arr.iter()
             .zip(names)
@@ -122,16 +113,14 @@ pub fn read_target_landmarks(path: impl AsRef<Path>) -> Result<Vec<TargetLandmar
     let out: Vec<TargetLandmark> = if let Some(list) = v.get("landmarks") {
         entries(path, list)?
     } else if let Some(pts) = v.get("points") {
-        let arr = pts
-            .as_array()
-            .ok_or_else(|| Error::parse(path, Some("points".into()), "expected an array of [x, y, z]"))?;
+        let arr = pts.as_array().ok_or_else(|| Error::parse(path, Some("points".into()), "expected an array of [x, y, z]"))?;
         let names = ibug_names(path, &v, arr.len())?;
         arr.iter()
             .zip(names)
             .enumerate()
             .map(|(i, (p, name))| {
-                let position: [f64; 3] = serde_json::from_value(p.clone())
-                    .map_err(|e| Error::parse(path, Some(format!("points[{i}]")), format!("expected [x, y, z]: {e}")))?;
+                let position: [f64; 3] =
+                    serde_json::from_value(p.clone()).map_err(|e| Error::parse(path, Some(format!("points[{i}]")), format!("expected [x, y, z]: {e}")))?;
                 Ok(TargetLandmark { name, position, triangle: None, barycentric: None })
             })
             .collect::<Result<_>>()?

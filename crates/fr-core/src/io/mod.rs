@@ -46,7 +46,10 @@ mod ply;
 #[cfg(test)]
 mod tests;
 
-pub use animation::{Marker, MarkerTrajectories, RegionFile, RegionSpec, check_markers, check_region_file, read_marker_csv, read_markers, read_obj_frames, read_regions, read_texture_png, write_marker_csv, write_markers, write_regions};
+pub use animation::{
+    Marker, MarkerTrajectories, RegionFile, RegionSpec, check_markers, check_region_file, read_marker_csv, read_markers, read_obj_frames, read_regions,
+    read_texture_png, write_marker_csv, write_markers, write_regions,
+};
 pub use gltf_read::{MorphAnimation, MorphSet, read_glb_morph_targets, read_glb_morph_targets_default};
 pub use gltf_write::{GlbOptions, write_glb};
 pub use landmarks::{read_source_landmarks, read_target_landmarks, write_source_landmarks, write_target_landmarks};
@@ -74,13 +77,7 @@ pub struct Limits {
 
 impl Default for Limits {
     fn default() -> Self {
-        Limits {
-            max_file_bytes: 2 << 30,
-            max_vertices: 50_000_000,
-            max_triangles: 100_000_000,
-            max_image_pixels: 16384 * 16384,
-            max_image_dimension: 32768,
-        }
+        Limits { max_file_bytes: 2 << 30, max_vertices: 50_000_000, max_triangles: 100_000_000, max_image_pixels: 16384 * 16384, max_image_dimension: 32768 }
     }
 }
 
@@ -109,16 +106,10 @@ pub fn read_mesh(path: impl AsRef<Path>, limits: &Limits) -> Result<Mesh> {
         "ply" => ply::read_ply(path, limits)?,
         "glb" | "gltf" => gltf_read::read_gltf_mesh(path, limits)?,
         "" => {
-            return Err(Error::input(
-                display(path),
-                format!("cannot tell the mesh format: no file extension (expected {MESH_EXTENSIONS})"),
-            ));
+            return Err(Error::input(display(path), format!("cannot tell the mesh format: no file extension (expected {MESH_EXTENSIONS})")));
         }
         other => {
-            return Err(Error::input(
-                display(path),
-                format!("unknown mesh format `.{other}` (expected {MESH_EXTENSIONS})"),
-            ));
+            return Err(Error::input(display(path), format!("unknown mesh format `.{other}` (expected {MESH_EXTENSIONS})")));
         }
     };
     mesh.validate(&display(path))?;
@@ -178,8 +169,7 @@ pub fn read_json<T: DeserializeOwned>(path: impl AsRef<Path>) -> Result<T> {
 /// Writes any serialisable value as pretty-printed JSON (with a final newline), atomically.
 pub fn write_json<T: Serialize + ?Sized>(path: impl AsRef<Path>, value: &T) -> Result<()> {
     let path = path.as_ref();
-    let mut bytes = serde_json::to_vec_pretty(value)
-        .map_err(|e| Error::input(display(path), format!("cannot serialise to JSON: {e}")))?;
+    let mut bytes = serde_json::to_vec_pretty(value).map_err(|e| Error::input(display(path), format!("cannot serialise to JSON: {e}")))?;
     bytes.push(b'\n');
     write_atomic(path, &bytes)
 }
@@ -208,9 +198,7 @@ pub fn load_texture_default(texture: &TextureRef) -> Result<image::RgbaImage> {
 pub fn save_png(path: impl AsRef<Path>, image: &image::RgbaImage) -> Result<()> {
     let path = path.as_ref();
     let mut buf = Vec::new();
-    image
-        .write_to(&mut std::io::Cursor::new(&mut buf), image::ImageFormat::Png)
-        .map_err(|e| Error::input(display(path), format!("cannot encode PNG: {e}")))?;
+    image.write_to(&mut std::io::Cursor::new(&mut buf), image::ImageFormat::Png).map_err(|e| Error::input(display(path), format!("cannot encode PNG: {e}")))?;
     write_atomic(path, &buf)
 }
 
@@ -259,23 +247,15 @@ fn decode_image(bytes: &[u8], what: &str, limits: &Limits) -> Result<image::Rgba
     use image::ImageReader;
     use std::io::Cursor;
     let open = || -> Result<ImageReader<Cursor<&[u8]>>> {
-        let r = ImageReader::new(Cursor::new(bytes))
-            .with_guessed_format()
-            .map_err(|e| Error::parse(what, None, format!("cannot read image: {e}")))?;
+        let r = ImageReader::new(Cursor::new(bytes)).with_guessed_format().map_err(|e| Error::parse(what, None, format!("cannot read image: {e}")))?;
         if r.format().is_none() {
             return Err(Error::parse(what, None, "not a PNG image (unrecognised image format)"));
         }
         Ok(r)
     };
-    let (w, h) = open()?
-        .into_dimensions()
-        .map_err(|e| Error::parse(what, None, format!("cannot read image header: {e}")))?;
+    let (w, h) = open()?.into_dimensions().map_err(|e| Error::parse(what, None, format!("cannot read image header: {e}")))?;
     let lim = |quantity: &str, found: u64, limit: u64| {
-        if found > limit {
-            Err(Error::LimitExceeded { what: what.to_string(), quantity: quantity.to_string(), found, limit })
-        } else {
-            Ok(())
-        }
+        if found > limit { Err(Error::LimitExceeded { what: what.to_string(), quantity: quantity.to_string(), found, limit }) } else { Ok(()) }
     };
     lim("image width (pixels)", w as u64, limits.max_image_dimension as u64)?;
     lim("image height (pixels)", h as u64, limits.max_image_dimension as u64)?;

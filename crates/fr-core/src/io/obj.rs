@@ -90,10 +90,7 @@ pub(super) fn read_obj(path: &Path, limits: &Limits) -> Result<Mesh> {
                     let vt = parts.next().filter(|s| !s.is_empty());
                     let vi = resolve_index(v, positions.len()).map_err(|m| err(line_no, format!("face corner `{t}`: vertex {m}")))?;
                     let ti = match vt {
-                        Some(s) => Some(
-                            resolve_index(s, coords.len())
-                                .map_err(|m| err(line_no, format!("face corner `{t}`: texture coordinate {m}")))?,
-                        ),
+                        Some(s) => Some(resolve_index(s, coords.len()).map_err(|m| err(line_no, format!("face corner `{t}`: texture coordinate {m}")))?),
                         None => None,
                     };
                     corners.push((vi, ti));
@@ -129,11 +126,7 @@ pub(super) fn read_obj(path: &Path, limits: &Limits) -> Result<Mesh> {
         }
     }
 
-    let uv = if all_faces_have_uv && !coords.is_empty() && !triangles.is_empty() {
-        Some(UvChannel { coords, triangles: uv_triangles })
-    } else {
-        None
-    };
+    let uv = if all_faces_have_uv && !coords.is_empty() && !triangles.is_empty() { Some(UvChannel { coords, triangles: uv_triangles }) } else { None };
     let texture = find_texture(path, limits, &mtllibs, &used_materials);
     Ok(Mesh { positions, triangles, uv, texture })
 }
@@ -164,11 +157,7 @@ fn find_texture(obj_path: &Path, limits: &Limits, mtllibs: &[String], used: &[St
     for lib in mtllibs {
         // One file name with spaces, or several names separated by spaces.
         let whole = dir.join(lib.replace('\\', "/"));
-        let files: Vec<PathBuf> = if whole.is_file() {
-            vec![whole]
-        } else {
-            lib.split_whitespace().map(|s| dir.join(s.replace('\\', "/"))).collect()
-        };
+        let files: Vec<PathBuf> = if whole.is_file() { vec![whole] } else { lib.split_whitespace().map(|s| dir.join(s.replace('\\', "/"))).collect() };
         for f in files {
             if let Ok(bytes) = read_limited(&f, limits.max_file_bytes) {
                 let mtl_dir = f.parent().map(Path::to_path_buf).unwrap_or_default();
@@ -178,11 +167,7 @@ fn find_texture(obj_path: &Path, limits: &Limits, mtllibs: &[String], used: &[St
             }
         }
     }
-    let pick = if used.is_empty() {
-        materials.first()
-    } else {
-        used.iter().find_map(|u| materials.iter().find(|(n, _)| n == u))
-    };
+    let pick = if used.is_empty() { materials.first() } else { used.iter().find_map(|u| materials.iter().find(|(n, _)| n == u)) };
     pick.map(|(_, p)| TextureRef::File(p.clone()))
 }
 
@@ -313,10 +298,7 @@ pub fn write_mtl(path: impl AsRef<Path>, material: &ObjMaterial) -> Result<()> {
 
 fn check_material_name(path: &Path, m: &ObjMaterial) -> Result<()> {
     if m.name.is_empty() || m.name.chars().any(char::is_whitespace) {
-        return Err(Error::input(
-            display(path),
-            format!("material name {:?} must be non-empty and contain no whitespace", m.name),
-        ));
+        return Err(Error::input(display(path), format!("material name {:?} must be non-empty and contain no whitespace", m.name)));
     }
     Ok(())
 }

@@ -116,9 +116,7 @@ pub(super) fn read_ply(path: &Path, limits: &Limits) -> Result<Mesh> {
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let mut reader = Reader::new(BufReader::new(file));
     let parser = Parser::<Row>::new();
-    let header = parser
-        .read_header(&mut reader)
-        .map_err(|e| Error::parse(path, Some("header".to_string()), e.to_string()))?;
+    let header = parser.read_header(&mut reader).map_err(|e| Error::parse(path, Some("header".to_string()), e.to_string()))?;
 
     // Counts and plausibility, before any body is read.
     let Some(vdef) = header.elements.get("vertex") else {
@@ -210,11 +208,7 @@ pub(super) fn read_ply(path: &Path, limits: &Limits) -> Result<Mesh> {
                     let mut idx = Vec::with_capacity(list.len());
                     for &v in &list {
                         if v < 0 || v >= vdef.count as i64 {
-                            return Err(Error::parse(
-                                path,
-                                location(),
-                                format!("face uses vertex {v}, but there are {} vertices", vdef.count),
-                            ));
+                            return Err(Error::parse(path, location(), format!("face uses vertex {v}, but there are {} vertices", vdef.count)));
                         }
                         idx.push(v as u32);
                     }

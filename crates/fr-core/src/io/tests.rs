@@ -23,22 +23,10 @@ fn data(rel: &str) -> PathBuf {
 /// two texture coordinates each). All values are exact in f32.
 fn seam_square() -> Mesh {
     Mesh {
-        positions: vec![
-            DVec3::new(0.0, 0.0, 0.0),
-            DVec3::new(1.0, 0.0, 0.0),
-            DVec3::new(1.0, 1.0, 0.25),
-            DVec3::new(0.0, 1.0, 0.5),
-        ],
+        positions: vec![DVec3::new(0.0, 0.0, 0.0), DVec3::new(1.0, 0.0, 0.0), DVec3::new(1.0, 1.0, 0.25), DVec3::new(0.0, 1.0, 0.5)],
         triangles: vec![[0, 1, 2], [0, 2, 3]],
         uv: Some(UvChannel {
-            coords: vec![
-                DVec2::new(0.0, 0.0),
-                DVec2::new(0.5, 0.0),
-                DVec2::new(0.5, 0.5),
-                DVec2::new(0.5, 0.25),
-                DVec2::new(1.0, 0.75),
-                DVec2::new(0.5, 1.0),
-            ],
+            coords: vec![DVec2::new(0.0, 0.0), DVec2::new(0.5, 0.0), DVec2::new(0.5, 0.5), DVec2::new(0.5, 0.25), DVec2::new(1.0, 0.75), DVec2::new(0.5, 1.0)],
             triangles: vec![[0, 1, 2], [3, 4, 5]],
         }),
         texture: None,
@@ -146,11 +134,7 @@ fn glb_morph_targets_and_animation_round_trip() {
     let m = seam_square();
     let t0 = vec![DVec3::new(0.5, 0.0, 0.0), DVec3::ZERO, DVec3::new(0.0, -0.25, 1.0), DVec3::new(0.0, 0.0, 2.0)];
     let t1 = vec![DVec3::ZERO, DVec3::new(0.0, 0.125, 0.0), DVec3::ZERO, DVec3::new(-1.0, 0.0, 0.0)];
-    let anim = MorphAnimation {
-        name: "wave".into(),
-        times: vec![0.0, 0.5, 1.0],
-        weights: vec![vec![0.0, 0.0], vec![0.5, 0.25], vec![1.0, 0.0]],
-    };
+    let anim = MorphAnimation { name: "wave".into(), times: vec![0.0, 0.5, 1.0], weights: vec![vec![0.0, 0.0], vec![0.5, 0.25], vec![1.0, 0.0]] };
     let opts = GlbOptions {
         texture_png: Some(small_png()),
         morph_targets: vec![("jawOpen".into(), t0.clone()), ("smile".into(), t1.clone())],
@@ -588,13 +572,61 @@ fn bad_gltf_json_documents() {
     assert_eq!(m.triangles, vec![[0, 1, 2]]);
     let cases = [
         ("pos99.gltf", base(acc.clone(), view.clone(), serde_json::json!({"attributes": {"POSITION": 99}})), "accessor 99"),
-        ("view9.gltf", base(serde_json::json!([{"bufferView": 9, "componentType": 5126, "count": 3, "type": "VEC3"}]), view.clone(), serde_json::json!({"attributes": {"POSITION": 0}})), "buffer view 9"),
-        ("count.gltf", base(serde_json::json!([{"bufferView": 0, "componentType": 5126, "count": 300, "type": "VEC3"}]), view.clone(), serde_json::json!({"attributes": {"POSITION": 0}})), "300 elements"),
-        ("huge.gltf", base(serde_json::json!([{"componentType": 5126, "count": 4000000000u64, "type": "VEC3"}]), view.clone(), serde_json::json!({"attributes": {"POSITION": 0}})), "above the limit"),
-        ("zeros.gltf", base(serde_json::json!([{"componentType": 5126, "count": 40000000u64, "type": "VEC3"}]), view.clone(), serde_json::json!({"attributes": {"POSITION": 0}})), "without a bufferView"),
-        ("viewlen.gltf", base(acc.clone(), serde_json::json!([{"buffer": 0, "byteLength": 3600}]), serde_json::json!({"attributes": {"POSITION": 0}})), "outside buffer"),
-        ("stride.gltf", base(acc.clone(), serde_json::json!([{"buffer": 0, "byteLength": 36, "byteStride": 4}]), serde_json::json!({"attributes": {"POSITION": 0}})), "byteStride"),
-        ("index.gltf", base(serde_json::json!([{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}, {"bufferView": 0, "byteOffset": 12, "componentType": 5125, "count": 3, "type": "SCALAR"}]), view.clone(), serde_json::json!({"attributes": {"POSITION": 0}, "indices": 1})), "out of range"),
+        (
+            "view9.gltf",
+            base(
+                serde_json::json!([{"bufferView": 9, "componentType": 5126, "count": 3, "type": "VEC3"}]),
+                view.clone(),
+                serde_json::json!({"attributes": {"POSITION": 0}}),
+            ),
+            "buffer view 9",
+        ),
+        (
+            "count.gltf",
+            base(
+                serde_json::json!([{"bufferView": 0, "componentType": 5126, "count": 300, "type": "VEC3"}]),
+                view.clone(),
+                serde_json::json!({"attributes": {"POSITION": 0}}),
+            ),
+            "300 elements",
+        ),
+        (
+            "huge.gltf",
+            base(
+                serde_json::json!([{"componentType": 5126, "count": 4000000000u64, "type": "VEC3"}]),
+                view.clone(),
+                serde_json::json!({"attributes": {"POSITION": 0}}),
+            ),
+            "above the limit",
+        ),
+        (
+            "zeros.gltf",
+            base(
+                serde_json::json!([{"componentType": 5126, "count": 40000000u64, "type": "VEC3"}]),
+                view.clone(),
+                serde_json::json!({"attributes": {"POSITION": 0}}),
+            ),
+            "without a bufferView",
+        ),
+        (
+            "viewlen.gltf",
+            base(acc.clone(), serde_json::json!([{"buffer": 0, "byteLength": 3600}]), serde_json::json!({"attributes": {"POSITION": 0}})),
+            "outside buffer",
+        ),
+        (
+            "stride.gltf",
+            base(acc.clone(), serde_json::json!([{"buffer": 0, "byteLength": 36, "byteStride": 4}]), serde_json::json!({"attributes": {"POSITION": 0}})),
+            "byteStride",
+        ),
+        (
+            "index.gltf",
+            base(
+                serde_json::json!([{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}, {"bufferView": 0, "byteOffset": 12, "componentType": 5125, "count": 3, "type": "SCALAR"}]),
+                view.clone(),
+                serde_json::json!({"attributes": {"POSITION": 0}, "indices": 1}),
+            ),
+            "out of range",
+        ),
         ("nopos.gltf", base(acc.clone(), view.clone(), serde_json::json!({"attributes": {}})), "POSITION"),
     ];
     for (name, doc, needle) in cases {

@@ -45,7 +45,8 @@ fn face(x: f64, y: f64) -> f64 {
 
 /// The scan: scaled ×1.2, moved, with a wider nose and a brow.
 fn scan(x: f64, y: f64) -> DVec3 {
-    let z = 0.62 * (-(x * x + y * y) * 1.4).exp() + 0.3 * (-(x * x * 7.0 + (y + 0.1) * (y + 0.1) * 3.0)).exp() + 0.08 * (-((y - 0.45) * (y - 0.45) * 30.0)).exp();
+    let z =
+        0.62 * (-(x * x + y * y) * 1.4).exp() + 0.3 * (-(x * x * 7.0 + (y + 0.1) * (y + 0.1) * 3.0)).exp() + 0.08 * (-((y - 0.45) * (y - 0.45) * 30.0)).exp();
     DVec3::new(1.2 * x + 5.0, 1.2 * y - 2.0, 1.2 * z + 1.0)
 }
 
@@ -82,11 +83,8 @@ pub fn write_small_registration(dir: &Path) {
     fr_core::io::write_obj(dir.join("registered.obj"), &fitted, None).unwrap();
     fr_core::io::write_source_landmarks(dir.join("source_landmarks.json"), &sl).unwrap();
     fr_core::io::write_target_landmarks(dir.join("landmarks_target.json"), &tl).unwrap();
-    let lms: Vec<serde_json::Value> = tl
-        .iter()
-        .enumerate()
-        .map(|(k, l)| serde_json::json!({"name": l.name, "residual_abs": 0.001 * k as f64, "confidence": 0.9, "given": k == 0}))
-        .collect();
+    let lms: Vec<serde_json::Value> =
+        tl.iter().enumerate().map(|(k, l)| serde_json::json!({"name": l.name, "residual_abs": 0.001 * k as f64, "confidence": 0.9, "given": k == 0})).collect();
     let report = serde_json::json!({
         "tool": "fr", "command": "register", "total_seconds": 0.25,
         "inputs": {"src": "source.obj", "tgt": "target.obj", "src_landmarks": "source_landmarks.json", "tgt_landmarks": null},
