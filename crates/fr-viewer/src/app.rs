@@ -9,7 +9,7 @@ use egui::{Color32, Key, KeyboardShortcut, Modifiers, PointerButton, Rect, Sense
 
 use crate::camera::Camera;
 use crate::render::SceneRenderer;
-use crate::scene::{Layer, Scene};
+use crate::scene::{Layer, RefineOutcome, Scene, Shading};
 
 /// GPU pieces the app uses when eframe runs on wgpu.
 struct Gfx {
@@ -38,6 +38,20 @@ pub struct ViewerApp {
     pub view_rect: Option<Rect>,
     printed_layout: Option<String>,
     gfx: Option<Gfx>,
+    /// An edit finished this frame: autosave and re-run the refinement at the end of the frame.
+    edit_finished_pending: bool,
+    /// Animation playing (else paused / rest pose).
+    pub playing: bool,
+    /// The close-with-unsaved-changes prompt is open.
+    pub confirm_close: bool,
+    /// The user chose to close; the next close request goes through.
+    close_confirmed: bool,
+    /// Re-run the refinement after each finished edit (drag release, undo, redo, restore).
+    pub auto_refine: bool,
+    /// With `FR_VIEWER_TIME_TO_FIRST_FRAME` set: when the app was created (or the process
+    /// start given in it), until the first frame showing the scene has been submitted.
+    first_frame_clock: Option<std::time::Instant>,
+    printed_first_frame: bool,
 }
 
 /// Pixels within which a click grabs a landmark marker.
@@ -59,6 +73,13 @@ impl ViewerApp {
             view_rect: None,
             printed_layout: None,
             gfx,
+            edit_finished_pending: false,
+            playing: false,
+            confirm_close: false,
+            close_confirmed: false,
+            auto_refine: true,
+            printed_first_frame: false,
+            first_frame_clock: std::env::var_os("FR_VIEWER_TIME_TO_FIRST_FRAME").map(|_| crate::process_start()),
         };
         if let Some(d) = dir {
             app.open(&d);
@@ -78,6 +99,7 @@ impl ViewerApp {
                 self.error = None;
                 self.status = Some(format!("opened {}", dir.display()));
                 self.dragging = None;
+                self.playing = false;
             }
             Err(e) => {
                 self.error = Some(e);
@@ -118,6 +140,40 @@ impl ViewerApp {
                 ui.add(egui::Slider::new(&mut lv.opacity, 0.0..=1.0).text("opacity"));
             });
         }
+        ui.horizontal(|ui| {
+            ui.label("Shading:");
+            for m in Shading::ALL {
+                ui.radio_value(&mut scene.view.shading, m, m.label());
+            }
+        });
+        if scene.view.shading == Shading::Textured && scene.textures.iter().all(Option::is_none) {
+            ui.weak("No textures in this registration (run fr register --texture).");
+        }
+        if scene.view.shading == Shading::Heatmap {
+            let d = scene.target_diagonal();
+            let mut pct = 100.0 * scene.view.heat_range_rel.unwrap_or(0.01);
+            let r = ui.add(egui::Slider::new(&mut pct, 0.01..=10.0).logarithmic(true).text("% of D = red"));
+            if r.changed() {
+                scene.view.heat_range_rel = Some(pct / 100.0);
+            }
+            match &scene.heatmap {
+                Some(h) => {
+                    ui.label(format!(
+                        "Distance to the scan: median {:.3e} ({:.3} % of D), p95 {:.3e} ({:.3} % of D)",
+                        h.median_abs,
+                        100.0 * h.median_abs / d,
+                        h.p95_abs,
+                        100.0 * h.p95_abs / d
+                    ));
+                }
+                None => {
+                    ui.horizontal(|ui| {
+                        ui.spinner();
+                        ui.label("computing the heatmap…");
+                    });
+                }
+            }
+        }
         ui.checkbox(&mut scene.view.wireframe, "Wireframe overlay");
         ui.checkbox(&mut scene.view.landmarks, "Landmark markers");
         ui.horizontal(|ui| {
@@ -131,16 +187,78 @@ impl ViewerApp {
                 self.camera.side();
             }
         });
+        if let Some(a) = &scene.animation {
+            ui.separator();
+            ui.strong(format!("Animation ({} morph targets, {:.2} s)", a.targets(), a.duration()));
+            ui.weak(a.path.display().to_string());
+            let dur = a.duration();
+            let mut t = scene.anim_time.unwrap_or(0.0);
+            ui.horizontal(|ui| {
+                if ui.button(if self.playing { "Pause" } else { "Play" }).clicked() {
+                    self.playing = !self.playing;
+                    if self.playing && t >= dur {
+                        t = 0.0;
+                    }
+                    scene.set_anim_time(Some(t));
+                }
+                if ui.button("Rest pose").clicked() {
+                    self.playing = false;
+                    scene.set_anim_time(None);
+                }
+            });
+            if ui.add(egui::Slider::new(&mut t, 0.0..=dur.max(1e-6)).text("s")).changed() {
+                self.playing = false;
+                scene.set_anim_time(Some(t));
+            }
+        }
         ui.separator();
         ui.strong("Landmark edits");
+        if let Some(o) = &scene.offered {
+            let what = if o.autosave { "Unsaved corrections from an earlier session" } else { "Saved corrections" };
+            let autosave = o.autosave;
+            ui.colored_label(Color32::from_rgb(240, 190, 60), format!("{what} found: {}", o.path.display()));
+            ui.horizontal(|ui| {
+                if ui.button("Restore").clicked() {
+                    match scene.restore_offered() {
+                        Ok(_) => self.edit_finished_pending = true,
+                        Err(e) => self.error = Some(e),
+                    }
+                }
+                if ui.button(if autosave { "Discard" } else { "Ignore" }).clicked() {
+                    scene.discard_offered();
+                }
+            });
+        }
         ui.horizontal(|ui| {
-            if ui.add_enabled(scene.can_undo(), egui::Button::new("Undo")).clicked() {
-                scene.undo();
+            if ui.add_enabled(scene.can_undo(), egui::Button::new("Undo")).clicked() && scene.undo() {
+                self.edit_finished_pending = true;
             }
-            if ui.add_enabled(scene.can_redo(), egui::Button::new("Redo")).clicked() {
-                scene.redo();
+            if ui.add_enabled(scene.can_redo(), egui::Button::new("Redo")).clicked() && scene.redo() {
+                self.edit_finished_pending = true;
             }
         });
+        ui.checkbox(&mut self.auto_refine, "Re-run the refinement after each edit");
+        match &scene.refine_job {
+            Some(job) => {
+                let stage = job.stage.lock().map(|s| s.clone()).unwrap_or_default();
+                ui.horizontal(|ui| {
+                    ui.spinner();
+                    ui.label(format!("Refining: {stage} ({:.1} s)", job.started.elapsed().as_secs_f64()));
+                });
+            }
+            None => match &scene.refine_outcome {
+                Some(RefineOutcome::Done { seconds, median_rel }) => {
+                    ui.weak(format!("Refinement re-run done in {seconds:.2} s: surface error median {:.4} % of D", 100.0 * median_rel));
+                }
+                Some(RefineOutcome::Discarded) => {
+                    ui.weak("A refinement re-run was dropped: the landmarks changed meanwhile");
+                }
+                Some(RefineOutcome::Failed(e)) => {
+                    ui.colored_label(Color32::from_rgb(255, 90, 80), format!("Refinement re-run failed: {e}"));
+                }
+                None => {}
+            },
+        }
         ui.horizontal(|ui| {
             let l = ui.label("Save to:");
             ui.text_edit_singleline(&mut self.save_text).labelled_by(l.id);
@@ -242,8 +360,8 @@ impl ViewerApp {
                 }
             }
         }
-        if response.drag_stopped() {
-            self.dragging = None;
+        if response.drag_stopped() && self.dragging.take().is_some() {
+            self.edit_finished_pending = true;
         }
         if response.dragged_by(PointerButton::Secondary) || response.dragged_by(PointerButton::Middle) {
             let d = response.drag_delta();
@@ -293,6 +411,8 @@ impl ViewerApp {
             gfx.texture = Some((id, size));
             ui.painter().image(id, rect, Rect::from_min_max(pos2(0.0, 0.0), pos2(1.0, 1.0)), Color32::WHITE);
         }
+        self.legend(ui, rect);
+        let Some(gfx) = self.gfx.as_ref() else { return };
         if !gfx.renderer.too_large.is_empty() {
             let names: Vec<&str> = gfx.renderer.too_large.iter().map(|l| l.label()).collect();
             ui.painter().text(
@@ -353,22 +473,172 @@ impl ViewerApp {
         }
         let redo = ui.input_mut(|i| i.consume_shortcut(&KeyboardShortcut::new(Modifiers::COMMAND | Modifiers::SHIFT, Key::Z)));
         let undo = ui.input_mut(|i| i.consume_shortcut(&KeyboardShortcut::new(Modifiers::COMMAND, Key::Z)));
-        if let Some(s) = self.scene.as_mut() {
-            if redo {
-                s.redo();
-            } else if undo {
-                s.undo();
+        if let Some(s) = self.scene.as_mut()
+            && ((redo && s.redo()) || (!redo && undo && s.undo()))
+        {
+            self.edit_finished_pending = true;
+        }
+    }
+}
+
+impl ViewerApp {
+    /// After a finished edit (drag release, undo, redo, restore): autosave, re-run the refinement.
+    fn edit_finished(&mut self) {
+        let Some(s) = self.scene.as_mut() else { return };
+        if let Err(e) = s.autosave() {
+            self.error = Some(e);
+        }
+        if self.auto_refine
+            && let Err(e) = s.start_refinement()
+        {
+            self.status = Some(format!("refinement not re-run: {e}"));
+        }
+    }
+
+    /// Opens what was dropped on the window: a folder, or the folder of a dropped file (e.g.
+    /// its report.json or registered.obj).
+    pub fn open_dropped(&mut self, paths: &[PathBuf]) {
+        let Some(p) = paths.first() else { return };
+        let dir = if p.is_dir() { p.clone() } else { p.parent().map(Path::to_path_buf).unwrap_or_default() };
+        self.open(&dir);
+    }
+
+    /// The close-with-unsaved-changes prompt.
+    fn close_prompt(&mut self, ui: &mut egui::Ui) {
+        let ctx = ui.ctx().clone();
+        let dirty = self.scene.as_ref().is_some_and(|s| s.dirty);
+        if ctx.input(|i| i.viewport().close_requested()) && dirty && !self.close_confirmed {
+            ctx.send_viewport_cmd(egui::ViewportCommand::CancelClose);
+            self.confirm_close = true;
+        }
+        if !self.confirm_close {
+            return;
+        }
+        egui::Modal::new(egui::Id::unique("confirm_close")).show(&ctx, |ui| {
+            ui.strong("The landmarks have unsaved changes");
+            if let Some(s) = &self.scene {
+                ui.label(format!("They are autosaved in {} and offered when this folder is opened again.", s.autosave_path().display()));
             }
+            ui.horizontal(|ui| {
+                if ui.button("Save and close").clicked() {
+                    self.save();
+                    if self.scene.as_ref().is_some_and(|s| !s.dirty) {
+                        self.close_confirmed = true;
+                        ctx.send_viewport_cmd(egui::ViewportCommand::Close);
+                    }
+                    self.confirm_close = false;
+                }
+                if ui.button("Close without saving").clicked() {
+                    self.close_confirmed = true;
+                    self.confirm_close = false;
+                    ctx.send_viewport_cmd(egui::ViewportCommand::Close);
+                }
+                if ui.button("Cancel").clicked() {
+                    self.confirm_close = false;
+                }
+            });
+        });
+    }
+
+    /// Heatmap legend: the colour ramp from 0 to the range, in target units and % of D.
+    fn legend(&self, ui: &egui::Ui, rect: Rect) {
+        let Some(s) = &self.scene else { return };
+        let Some(range) = s.heat_range_abs().filter(|_| s.view.shading == Shading::Heatmap && s.heatmap.is_some()) else { return };
+        let d = s.target_diagonal();
+        let painter = ui.painter();
+        let (w, h) = (260.0, 14.0);
+        let origin = rect.left_bottom() + egui::vec2(16.0, -44.0);
+        painter.rect_filled(Rect::from_min_size(origin - egui::vec2(8.0, 22.0), egui::vec2(w + 16.0, h + 50.0)), 4.0, Color32::from_black_alpha(170));
+        let n = 48;
+        for k in 0..n {
+            let c = crate::heatmap::colormap((k as f32 + 0.5) / n as f32);
+            let x0 = origin.x + w * k as f32 / n as f32;
+            let r = Rect::from_min_max(pos2(x0, origin.y), pos2(x0 + w / n as f32 + 0.5, origin.y + h));
+            painter.rect_filled(r, 0.0, Color32::from(egui::Rgba::from_rgb(c[0], c[1], c[2])));
+        }
+        let font = egui::FontId::proportional(12.0);
+        painter.text(origin - egui::vec2(0.0, 4.0), egui::Align2::LEFT_BOTTOM, "distance to the scan (scan units; % of D)", font.clone(), Color32::WHITE);
+        for f in [0.0, 0.5, 1.0] {
+            let v = f * range;
+            let label = if f == 0.0 { "0".to_string() } else { format!("{}{v:.3e}\n{:.3} %", if f == 1.0 { "≥" } else { "" }, 100.0 * v / d) };
+            let align = if f == 0.0 {
+                egui::Align2::LEFT_TOP
+            } else if f == 1.0 {
+                egui::Align2::RIGHT_TOP
+            } else {
+                egui::Align2::CENTER_TOP
+            };
+            painter.text(pos2(origin.x + w * f as f32, origin.y + h + 2.0), align, label, font.clone(), Color32::WHITE);
+        }
+    }
+
+    /// One frame's bookkeeping before the panels: background results, animation clock, drops.
+    fn before_frame(&mut self, ui: &mut egui::Ui) {
+        let dropped: Vec<PathBuf> = ui.input(|i| i.raw.dropped_files.iter().map(|f| f.path().to_path_buf()).collect());
+        if !dropped.is_empty() {
+            self.open_dropped(&dropped);
+        }
+        let dt = ui.input(|i| i.stable_dt).min(0.1) as f64;
+        let playing = self.playing;
+        if let Some(s) = self.scene.as_mut() {
+            if playing && let Some(a) = &s.animation {
+                let dur = a.duration();
+                let t = s.anim_time.unwrap_or(0.0) + dt;
+                s.set_anim_time(Some(if t > dur { 0.0 } else { t }));
+                ui.ctx().request_repaint();
+            }
+            if s.poll() {
+                ui.ctx().request_repaint_after(std::time::Duration::from_millis(30));
+            }
+        }
+    }
+
+    /// With `FR_VIEWER_TIME_TO_FIRST_FRAME` set, prints (once) the seconds from the process start
+    /// to the first frame showing the scene being presented (measured at the start of the
+    /// following frame, which eframe runs after presenting); with the value `exit`, then closes.
+    fn report_first_frame(&mut self, ui: &egui::Ui, scene_drawn: bool) {
+        let Some(t0) = self.first_frame_clock else { return };
+        if self.printed_first_frame {
+            self.first_frame_clock = None;
+            println!("{}", serde_json::json!({"time_to_first_frame_s": t0.elapsed().as_secs_f64()}));
+            if std::env::var("FR_VIEWER_TIME_TO_FIRST_FRAME").is_ok_and(|v| v == "exit") {
+                ui.ctx().send_viewport_cmd(egui::ViewportCommand::Close);
+            }
+        } else if scene_drawn {
+            self.printed_first_frame = true;
+            ui.ctx().request_repaint();
         }
     }
 }
 
 impl eframe::App for ViewerApp {
     fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
+        let presented = self.printed_first_frame;
+        self.before_frame(ui);
         self.shortcuts(ui);
         egui::Panel::left("side").default_size(340.0).show(ui, |ui| {
             egui::ScrollArea::vertical().show(ui, |ui| self.side_panel(ui));
         });
         egui::CentralPanel::default().frame(egui::Frame::NONE).show(ui, |ui| self.central(ui));
+        if std::mem::take(&mut self.edit_finished_pending) {
+            self.edit_finished();
+            ui.ctx().request_repaint();
+        }
+        if ui.input(|i| !i.raw.hovered_files.is_empty())
+            && let Some(r) = self.view_rect
+        {
+            ui.painter().rect_filled(r, 0.0, Color32::from_black_alpha(160));
+            ui.painter().text(
+                r.center(),
+                egui::Align2::CENTER_CENTER,
+                "Drop a registration folder (or a file in it) to open it",
+                egui::FontId::proportional(20.0),
+                Color32::WHITE,
+            );
+        }
+        self.close_prompt(ui);
+        let drawn = self.scene.is_some() && self.gfx.as_ref().is_some_and(|g| g.texture.is_some());
+        let _ = presented;
+        self.report_first_frame(ui, drawn);
     }
 }

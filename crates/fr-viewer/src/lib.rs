@@ -3,14 +3,24 @@
 //! - [`scene`]: the loaded registration and the view/edit state (no window, no GPU);
 //! - [`camera`]: orbit camera, frame-all / front / side, picking rays;
 //! - [`render`]: offscreen wgpu renderer (usable headless);
+//! - [`heatmap`]: distance of the fitted mesh to the scan and its colour map;
+//! - [`animation`]: playback of a retargeted animation GLB;
 //! - [`app`]: the eframe app (side panel + 3-D view).
 //!
 //! Loading errors are shown in the window, never panics.
 
+pub mod animation;
 pub mod app;
 pub mod camera;
+pub mod heatmap;
 pub mod render;
 pub mod scene;
 
 pub use app::ViewerApp;
 pub use scene::Scene;
+
+/// When the process started (first call wins: `main` calls it first thing).
+pub fn process_start() -> std::time::Instant {
+    static START: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
+    *START.get_or_init(std::time::Instant::now)
+}

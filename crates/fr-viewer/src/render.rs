@@ -5,7 +5,10 @@
 //! `egui_wgpu::Renderer::register_native_texture` (egui's own render pass has no depth
 //! attachment, so the 3-D view cannot be drawn there directly).
 //!
-//! Drawing: smooth-shaded meshes (two-sided headlight, per-vertex normals) with depth; opaque
+//! Drawing: smooth-shaded meshes (two-sided headlight, per-vertex normals) with depth, coloured
+//! per [`Shading`]: the layer colour, its texture (sRGB, bilinear, OBJ v flipped to wgpu's
+//! top-left origin; vertices are split where a vertex has several UVs), or the heatmap's
+//! per-vertex colours on the fitted mesh; opaque
 //! layers first, then translucent ones without depth writes; an optional wireframe overlay
 //! (line list, pulled slightly towards the camera); landmark markers as small octahedra
 //! (target landmarks red, the fitted mesh's landmark vertices blue, the selected one yellow).
@@ -17,7 +20,7 @@ use glam::{DVec3, Mat4, Vec3};
 use wgpu::util::DeviceExt;
 
 use crate::camera::Camera;
-use crate::scene::{Layer, Scene};
+use crate::scene::{Layer, Scene, Shading};
 
 /// Colour format of the offscreen target (egui's own textures use the same).
 pub const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
@@ -65,6 +68,7 @@ struct Vertex {
     pos: [f32; 3],
     normal: [f32; 3],
     color: [f32; 4],
+    uv: [f32; 2],
 }
 
 #[repr(C)]
@@ -75,15 +79,17 @@ struct Uniforms {
     light: [f32; 4],
     /// Eye position (xyz).
     eye: [f32; 4],
-    /// x: pull towards the eye (world units), y: 1 = shaded, 0 = flat colour.
+    /// x: pull towards the eye (world units), y: 1 = shaded, 0 = flat colour, z: 1 = textured.
     params: [f32; 4],
 }
 
 const SHADER: &str = r#"
 struct U { view_proj: mat4x4<f32>, color: vec4<f32>, light: vec4<f32>, eye: vec4<f32>, params: vec4<f32> };
 @group(0) @binding(0) var<uniform> u: U;
-struct VIn { @location(0) pos: vec3<f32>, @location(1) normal: vec3<f32>, @location(2) color: vec4<f32> };
-struct VOut { @builtin(position) clip: vec4<f32>, @location(0) normal: vec3<f32>, @location(1) color: vec4<f32> };
+@group(1) @binding(0) var tex: texture_2d<f32>;
+@group(1) @binding(1) var samp: sampler;
+struct VIn { @location(0) pos: vec3<f32>, @location(1) normal: vec3<f32>, @location(2) color: vec4<f32>, @location(3) uv: vec2<f32> };
+struct VOut { @builtin(position) clip: vec4<f32>, @location(0) normal: vec3<f32>, @location(1) color: vec4<f32>, @location(2) uv: vec2<f32> };
 @vertex fn vs(v: VIn) -> VOut {
     var o: VOut;
     var p = v.pos;
@@ -92,10 +98,14 @@ struct VOut { @builtin(position) clip: vec4<f32>, @location(0) normal: vec3<f32>
     o.clip = u.view_proj * vec4<f32>(p, 1.0);
     o.normal = v.normal;
     o.color = v.color * u.color;
+    o.uv = v.uv;
     return o;
 }
 @fragment fn fs(i: VOut, @builtin(front_facing) ff: bool) -> @location(0) vec4<f32> {
-    if (u.params.y < 0.5) { return i.color; }
+    let texel = textureSample(tex, samp, i.uv);
+    var base = i.color;
+    if (u.params.z > 0.5) { base = vec4<f32>(base.rgb * texel.rgb, base.a); }
+    if (u.params.y < 0.5) { return base; }
     let l = normalize(u.light.xyz);
     var n = l;
     if (dot(i.normal, i.normal) > 1e-12) { n = normalize(i.normal); }
@@ -103,7 +113,7 @@ struct VOut { @builtin(position) clip: vec4<f32>, @location(0) normal: vec3<f32>
     let diff = max(dot(n, l), 0.0);
     let h = normalize(l + l);
     let spec = pow(max(dot(n, h), 0.0), 40.0) * 0.15;
-    return vec4<f32>(i.color.rgb * (0.22 + 0.78 * diff) + vec3<f32>(spec), i.color.a);
+    return vec4<f32>(base.rgb * (0.22 + 0.78 * diff) + vec3<f32>(spec), base.a);
 }
 "#;
 
@@ -121,8 +131,61 @@ fn layer_pull(layer: Layer) -> f32 {
 /// Pull of the wireframe overlay, same units.
 const WIRE_PULL: f32 = 2e-3;
 
-/// (geometry version, landmark positions, selection, camera origin) of an upload.
-type UploadKey = (u64, Vec<[f64; 3]>, Option<usize>, DVec3);
+/// (geometry version, landmark positions, selection, camera origin, heatmap colouring) of an upload.
+type UploadKey = (u64, Vec<[f64; 3]>, Option<usize>, DVec3, Option<(u64, u64)>);
+
+/// How a mesh's GPU vertices come from its vertices: one per distinct (vertex, UV corner) pair.
+struct Corners {
+    /// Mesh vertex of each GPU vertex.
+    vertex: Vec<u32>,
+    /// Texture coordinate of each GPU vertex (wgpu convention, v down).
+    uv: Vec<[f32; 2]>,
+    /// Triangles over the GPU vertices.
+    triangles: Vec<[u32; 3]>,
+}
+
+impl Corners {
+    fn of(mesh: &fr_core::Mesh) -> Corners {
+        let Some(uv) = mesh.uv.as_ref().filter(|uv| uv.triangles.len() == mesh.triangles.len()) else {
+            return Corners { vertex: (0..mesh.positions.len() as u32).collect(), uv: vec![[0.0; 2]; mesh.positions.len()], triangles: mesh.triangles.clone() };
+        };
+        let mut index: HashMap<(u32, u32), u32> = HashMap::with_capacity(mesh.positions.len() * 2);
+        let (mut vertex, mut uvs) = (Vec::new(), Vec::new());
+        let triangles = mesh
+            .triangles
+            .iter()
+            .zip(&uv.triangles)
+            .map(|(t, ut)| {
+                std::array::from_fn(|k| {
+                    *index.entry((t[k], ut[k])).or_insert_with(|| {
+                        vertex.push(t[k]);
+                        let c = uv.coords.get(ut[k] as usize).copied().unwrap_or_default();
+                        uvs.push([c.x as f32, 1.0 - c.y as f32]);
+                        (vertex.len() - 1) as u32
+                    })
+                })
+            })
+            .collect();
+        Corners { vertex, uv: uvs, triangles }
+    }
+
+    fn vertices(&self, mesh: &fr_core::Mesh, positions: &[DVec3], origin: DVec3, colors: Option<&[[f32; 4]]>) -> Vec<Vertex> {
+        let normals = mesh.vertex_normals_at(positions);
+        self.vertex
+            .iter()
+            .zip(&self.uv)
+            .map(|(&v, &uv)| {
+                let v = v as usize;
+                Vertex {
+                    pos: (positions[v] - origin).as_vec3().to_array(),
+                    normal: normals[v].as_vec3().to_array(),
+                    color: colors.and_then(|c| c.get(v).copied()).unwrap_or([1.0; 4]),
+                    uv,
+                }
+            })
+            .collect()
+    }
+}
 
 /// A mesh on the GPU.
 struct GpuMesh {
@@ -146,8 +209,17 @@ pub struct SceneRenderer {
     translucent: wgpu::RenderPipeline,
     lines: wgpu::RenderPipeline,
     layout: wgpu::BindGroupLayout,
+    tex_layout: wgpu::BindGroupLayout,
+    sampler: wgpu::Sampler,
+    /// 1 × 1 white texture, bound for untextured draws (made on the first sync).
+    white: Option<wgpu::BindGroup>,
+    /// Per layer with a texture: its bind group.
+    textures: HashMap<Layer, wgpu::BindGroup>,
     slots: Vec<Slot>,
     meshes: HashMap<Layer, GpuMesh>,
+    corners: HashMap<Layer, Corners>,
+    /// Scene whose textures are uploaded.
+    textures_of: Option<u64>,
     markers: Option<GpuMesh>,
     /// What was last uploaded; `None`: nothing yet.
     uploaded: Option<UploadKey>,
@@ -155,15 +227,6 @@ pub struct SceneRenderer {
     size: (u32, u32),
     /// Layers too large for the device's buffers (not drawn).
     pub too_large: Vec<Layer>,
-}
-
-fn layer_vertices(mesh: &fr_core::Mesh, origin: DVec3) -> Vec<Vertex> {
-    let normals = mesh.vertex_normals();
-    mesh.positions
-        .iter()
-        .zip(&normals)
-        .map(|(p, n)| Vertex { pos: (*p - origin).as_vec3().to_array(), normal: n.as_vec3().to_array(), color: [1.0; 4] })
-        .collect()
 }
 
 fn mesh_edges(triangles: &[[u32; 3]]) -> Vec<u32> {
@@ -185,7 +248,7 @@ fn push_marker(out: &mut Vec<Vertex>, idx: &mut Vec<u32>, c: Vec3, r: f32, color
                 let n = (a + b + cc).normalize();
                 let base = out.len() as u32;
                 for p in [a, b, cc] {
-                    out.push(Vertex { pos: (c + p * r).to_array(), normal: n.to_array(), color });
+                    out.push(Vertex { pos: (c + p * r).to_array(), normal: n.to_array(), color, uv: [0.0; 2] });
                 }
                 idx.extend([base, base + 1, base + 2]);
             }
@@ -227,9 +290,42 @@ impl SceneRenderer {
                 count: None,
             }],
         });
-        let pl =
-            device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor { label: Some("mesh"), bind_group_layouts: &[Some(&layout)], immediate_size: 0 });
-        let attrs = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x4];
+        let tex_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("texture"),
+            entries: &[
+                wgpu::BindGroupLayoutEntry {
+                    binding: 0,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Texture {
+                        sample_type: wgpu::TextureSampleType::Float { filterable: true },
+                        view_dimension: wgpu::TextureViewDimension::D2,
+                        multisampled: false,
+                    },
+                    count: None,
+                },
+                wgpu::BindGroupLayoutEntry {
+                    binding: 1,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Filtering),
+                    count: None,
+                },
+            ],
+        });
+        let sampler = device.create_sampler(&wgpu::SamplerDescriptor {
+            label: Some("texture"),
+            address_mode_u: wgpu::AddressMode::ClampToEdge,
+            address_mode_v: wgpu::AddressMode::ClampToEdge,
+            mag_filter: wgpu::FilterMode::Linear,
+            min_filter: wgpu::FilterMode::Linear,
+            mipmap_filter: wgpu::MipmapFilterMode::Linear,
+            ..Default::default()
+        });
+        let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("mesh"),
+            bind_group_layouts: &[Some(&layout), Some(&tex_layout)],
+            immediate_size: 0,
+        });
+        let attrs = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x4, 3 => Float32x2];
         let make = |topology, depth_write: bool, label: &str| {
             device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
                 label: Some(label),
@@ -272,8 +368,14 @@ impl SceneRenderer {
             translucent: make(wgpu::PrimitiveTopology::TriangleList, false, "translucent"),
             lines: make(wgpu::PrimitiveTopology::LineList, false, "wireframe"),
             layout,
+            tex_layout,
+            sampler,
+            white: None,
+            textures: HashMap::new(),
             slots: Vec::new(),
             meshes: HashMap::new(),
+            corners: HashMap::new(),
+            textures_of: None,
             markers: None,
             uploaded: None,
             color: None,
@@ -283,35 +385,60 @@ impl SceneRenderer {
     }
 
     /// Uploads what changed in the scene since the last call: every mesh when the camera origin
-    /// changed (or on the first call); only the fitted mesh's vertices when the geometry version
-    /// did (a landmark drag); the markers when the landmarks or the selection did.
+    /// or the scene changed (or on the first call), and the textures with a new scene; only the
+    /// fitted mesh's vertices when the geometry version or the heatmap colouring did (a landmark
+    /// drag, a refinement swapped in, an animation frame, a new heatmap); the markers when the
+    /// landmarks or the selection did.
     pub fn sync(&mut self, device: &wgpu::Device, queue: &wgpu::Queue, scene: &Scene, camera: &Camera) {
         let lms: Vec<[f64; 3]> = scene.target_landmarks.iter().map(|l| l.position).collect();
-        let key = (scene.geometry_version, lms, scene.selected, camera.origin);
-        if self.uploaded.as_ref() == Some(&key) {
+        let heat = self.heat_colors(scene);
+        let heat_key = heat.as_ref().map(|(k, _)| *k);
+        let key = (scene.geometry_version, lms, scene.selected, camera.origin, heat_key);
+        let new_scene = self.textures_of != Some(scene.id);
+        if !new_scene && self.uploaded.as_ref() == Some(&key) {
             return;
         }
+        if self.white.is_none() {
+            let white = image::RgbaImage::from_pixel(1, 1, image::Rgba([255; 4]));
+            self.white = Some(texture_bind_group(device, queue, &self.tex_layout, &self.sampler, &white));
+        }
         let origin = camera.origin;
-        let all = self.uploaded.as_ref().is_none_or(|u| u.3 != key.3);
+        let colors_of = |layer: Layer| if layer == Layer::Fitted { heat.as_ref().map(|(_, c)| c.as_slice()) } else { None };
+        if new_scene {
+            self.textures.clear();
+            for layer in Layer::ALL {
+                if let Some(img) = &scene.textures[layer.index()] {
+                    let img = fit_texture(img, device.limits().max_texture_dimension_2d);
+                    self.textures.insert(layer, texture_bind_group(device, queue, &self.tex_layout, &self.sampler, &img));
+                }
+            }
+            self.textures_of = Some(scene.id);
+        }
+        let all = new_scene || self.uploaded.as_ref().is_none_or(|u| u.3 != key.3);
         if all {
             self.meshes.clear();
+            self.corners.clear();
             self.too_large.clear();
             for layer in Layer::ALL {
                 let m = scene.mesh(layer);
-                let tris: Vec<u32> = m.triangles.iter().flatten().copied().collect();
-                let edges = mesh_edges(&m.triangles);
-                match upload(device, &layer_vertices(m, origin), &tris, &edges) {
+                let corners = Corners::of(m);
+                let tris: Vec<u32> = corners.triangles.iter().flatten().copied().collect();
+                let edges = mesh_edges(&corners.triangles);
+                let verts = corners.vertices(m, scene.display_positions(layer), origin, colors_of(layer));
+                match upload(device, &verts, &tris, &edges) {
                     Some(g) => {
                         self.meshes.insert(layer, g);
                     }
                     None => self.too_large.push(layer),
                 }
+                self.corners.insert(layer, corners);
             }
-        } else if self.uploaded.as_ref().is_some_and(|u| u.0 != key.0)
-            && let Some(gm) = self.meshes.get(&Layer::Fitted)
+        } else if self.uploaded.as_ref().is_some_and(|u| u.0 != key.0 || u.4 != key.4)
+            && let (Some(gm), Some(c)) = (self.meshes.get(&Layer::Fitted), self.corners.get(&Layer::Fitted))
         {
             // Same topology: rewrite the vertex buffer in place.
-            queue.write_buffer(&gm.vertices, 0, bytemuck::cast_slice(&layer_vertices(&scene.fitted, origin)));
+            let verts = c.vertices(&scene.fitted, scene.display_positions(Layer::Fitted), origin, colors_of(Layer::Fitted));
+            queue.write_buffer(&gm.vertices, 0, bytemuck::cast_slice(&verts));
         }
         let r = (scene.fitted.bounds().diagonal() * 0.006) as f32;
         let (mut v, mut idx) = (Vec::new(), Vec::new());
@@ -324,6 +451,17 @@ impl SceneRenderer {
         }
         self.markers = if v.is_empty() { None } else { upload(device, &v, &idx, &[]) };
         self.uploaded = Some(key);
+    }
+
+    /// The fitted mesh's heatmap colours when the heatmap is shown and computed, keyed by
+    /// (heatmap geometry version, range bits).
+    fn heat_colors(&self, scene: &Scene) -> Option<((u64, u64), Vec<[f32; 4]>)> {
+        if scene.view.shading != Shading::Heatmap {
+            return None;
+        }
+        let h = scene.heatmap.as_ref().filter(|h| h.distances.len() == scene.fitted.positions.len())?;
+        let range = scene.heat_range_abs()?;
+        Some(((h.geometry_version, range.to_bits()), crate::heatmap::colors(&h.distances, range)))
     }
 
     fn ensure_target(&mut self, device: &wgpu::Device, w: u32, h: u32) {
@@ -393,12 +531,21 @@ impl SceneRenderer {
         let light = (camera.back() + 0.35 * up - 0.25 * right).normalize();
         let diag = 2.0 * camera.radius;
         let eye = camera.eye();
-        let uni = |color: [f32; 4], pull: f32, shaded: bool| Uniforms {
+        let uni = |color: [f32; 4], pull: f32, shaded: bool, textured: bool| Uniforms {
             view_proj: view_proj.to_cols_array_2d(),
             color,
             light: light.extend(0.0).to_array(),
             eye: eye.extend(1.0).to_array(),
-            params: [pull * diag, if shaded { 1.0 } else { 0.0 }, 0.0, 0.0],
+            params: [pull * diag, if shaded { 1.0 } else { 0.0 }, if textured { 1.0 } else { 0.0 }, 0.0],
+        };
+        // Base colour of a layer's surface and whether it samples its texture.
+        let heat_shown = self.uploaded.as_ref().is_some_and(|u| u.4.is_some());
+        let surface = |l: Layer| -> ([f32; 3], bool) {
+            match scene.view.shading {
+                Shading::Textured if self.textures.contains_key(&l) => ([1.0; 3], true),
+                Shading::Heatmap if l == Layer::Fitted && heat_shown => ([1.0; 3], false),
+                _ => (l.color(), false),
+            }
         };
         // Draw list: (mesh, pipeline, index kind, uniforms).
         enum What {
@@ -416,31 +563,35 @@ impl SceneRenderer {
         for &l in &visible {
             let lv = scene.view.layer(l);
             if lv.opacity >= 1.0 {
-                let c = l.color();
-                draws.push((What::Layer(l), Pipe::Opaque, uni([c[0], c[1], c[2], 1.0], layer_pull(l), true)));
+                let (c, t) = surface(l);
+                draws.push((What::Layer(l), Pipe::Opaque, uni([c[0], c[1], c[2], 1.0], layer_pull(l), true, t)));
             }
         }
         if scene.view.landmarks && self.markers.is_some() {
-            draws.push((What::Markers, Pipe::Opaque, uni([1.0; 4], 0.0, true)));
+            draws.push((What::Markers, Pipe::Opaque, uni([1.0; 4], 0.0, true, false)));
         }
         if scene.view.wireframe {
             for &l in &visible {
                 let a = scene.view.layer(l).opacity.clamp(0.0, 1.0);
-                draws.push((What::Layer(l), Pipe::Lines, uni([0.05, 0.05, 0.06, 0.6 * a], WIRE_PULL + layer_pull(l), false)));
+                draws.push((What::Layer(l), Pipe::Lines, uni([0.05, 0.05, 0.06, 0.6 * a], WIRE_PULL + layer_pull(l), false, false)));
             }
         }
         for &l in &visible {
             let lv = scene.view.layer(l);
             if lv.opacity < 1.0 {
-                let c = l.color();
-                draws.push((What::Layer(l), Pipe::Translucent, uni([c[0], c[1], c[2], lv.opacity], layer_pull(l), true)));
+                let (c, t) = surface(l);
+                draws.push((What::Layer(l), Pipe::Translucent, uni([c[0], c[1], c[2], lv.opacity], layer_pull(l), true, t)));
             }
         }
         for (i, d) in draws.iter().enumerate() {
             let s = self.slot(device, i);
             queue.write_buffer(&s.buffer, 0, bytemuck::bytes_of(&d.2));
         }
-        let Some((_, cv, _, dv)) = &self.color else { return };
+        let textured = |what: &What| match what {
+            What::Layer(l) if scene.view.shading == Shading::Textured => self.textures.get(l),
+            _ => None,
+        };
+        let (Some((_, cv, _, dv)), Some(white)) = (&self.color, &self.white) else { return };
         let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("fr-viewer scene") });
         {
             let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
@@ -475,6 +626,7 @@ impl SceneRenderer {
                 }
                 pass.set_pipeline(pipeline);
                 pass.set_bind_group(0, &self.slots[i].bind, &[]);
+                pass.set_bind_group(1, if lines { white } else { textured(what).unwrap_or(white) }, &[]);
                 pass.set_vertex_buffer(0, m.vertices.slice(..));
                 pass.set_index_buffer(buf.slice(..), wgpu::IndexFormat::Uint32);
                 pass.draw_indexed(0..count, 0, 0..1);
@@ -519,4 +671,59 @@ impl SceneRenderer {
         buf.unmap();
         Ok(img)
     }
+}
+
+/// `img`, scaled down (aspect kept) when a side exceeds the device's texture limit.
+fn fit_texture(img: &image::RgbaImage, max_side: u32) -> std::borrow::Cow<'_, image::RgbaImage> {
+    let (w, h) = img.dimensions();
+    if w <= max_side && h <= max_side {
+        return std::borrow::Cow::Borrowed(img);
+    }
+    let s = max_side as f64 / w.max(h) as f64;
+    let (nw, nh) = (((w as f64 * s) as u32).max(1), ((h as f64 * s) as u32).max(1));
+    std::borrow::Cow::Owned(image::imageops::resize(img, nw, nh, image::imageops::FilterType::Triangle))
+}
+
+/// An sRGB texture of `img` with its mip chain (box-filtered on the CPU), and its bind group.
+fn texture_bind_group(
+    device: &wgpu::Device,
+    queue: &wgpu::Queue,
+    layout: &wgpu::BindGroupLayout,
+    sampler: &wgpu::Sampler,
+    img: &image::RgbaImage,
+) -> wgpu::BindGroup {
+    let (w, h) = img.dimensions();
+    let levels = 32 - w.max(h).max(1).leading_zeros();
+    let tex = device.create_texture(&wgpu::TextureDescriptor {
+        label: Some("layer texture"),
+        size: wgpu::Extent3d { width: w, height: h, depth_or_array_layers: 1 },
+        mip_level_count: levels,
+        sample_count: 1,
+        dimension: wgpu::TextureDimension::D2,
+        format: wgpu::TextureFormat::Rgba8UnormSrgb,
+        usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+        view_formats: &[],
+    });
+    let mut level = std::borrow::Cow::Borrowed(img);
+    for mip in 0..levels {
+        let (lw, lh) = level.dimensions();
+        queue.write_texture(
+            wgpu::TexelCopyTextureInfo { texture: &tex, mip_level: mip, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
+            level.as_raw(),
+            wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(4 * lw), rows_per_image: Some(lh) },
+            wgpu::Extent3d { width: lw, height: lh, depth_or_array_layers: 1 },
+        );
+        if mip + 1 < levels {
+            level = std::borrow::Cow::Owned(image::imageops::resize(level.as_ref(), (lw / 2).max(1), (lh / 2).max(1), image::imageops::FilterType::Triangle));
+        }
+    }
+    let view = tex.create_view(&Default::default());
+    device.create_bind_group(&wgpu::BindGroupDescriptor {
+        label: Some("layer texture"),
+        layout,
+        entries: &[
+            wgpu::BindGroupEntry { binding: 0, resource: wgpu::BindingResource::TextureView(&view) },
+            wgpu::BindGroupEntry { binding: 1, resource: wgpu::BindingResource::Sampler(sampler) },
+        ],
+    })
 }

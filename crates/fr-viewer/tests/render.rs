@@ -21,7 +21,7 @@ use std::path::Path;
 use fr_viewer::Scene;
 use fr_viewer::camera::Camera;
 use fr_viewer::render::{Gpu, SceneRenderer};
-use fr_viewer::scene::Layer;
+use fr_viewer::scene::{Layer, Shading};
 
 const W: u32 = 320;
 const H: u32 = 240;
@@ -147,4 +147,74 @@ fn toggles_and_views_change_the_image() {
     scene.view.layer_mut(Layer::Fitted).visible = false;
     let no_fit = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
     assert!(compare(&base, &no_fit).0 > (W * H / 200) as usize);
+}
+
+/// Fraction of pixels whose colour is within 40/255 (per channel, before shading) of a hue:
+/// pixels where `rgb` is a positive multiple of `c` within the tolerance.
+fn share_like(img: &image::RgbaImage, c: [u8; 3]) -> f64 {
+    let c = [c[0] as f64, c[1] as f64, c[2] as f64];
+    let n = img
+        .pixels()
+        .filter(|p| {
+            let q = [p[0] as f64, p[1] as f64, p[2] as f64];
+            let s = (q[0] * c[0] + q[1] * c[1] + q[2] * c[2]) / (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]);
+            s > 0.3 && (0..3).all(|k| (q[k] - s * c[k]).abs() < 40.0)
+        })
+        .count();
+    n as f64 / (img.width() * img.height()) as f64
+}
+
+#[test]
+fn renders_the_textured_registration_like_the_reference() {
+    let Some(gpu) = gpu_or_skip() else { return };
+    let d = common::fresh_dir("render-textured");
+    common::write_small_textured_registration(&d);
+    let mut scene = Scene::load(&d).unwrap();
+    assert!(scene.warnings.is_empty(), "{:?}", scene.warnings);
+    assert!(scene.textures[Layer::Target.index()].is_some() && scene.textures[Layer::Fitted.index()].is_some());
+    assert_eq!(scene.view.shading, Shading::Textured, "a textured registration opens textured");
+    let mut cam = Camera::default();
+    cam.frame(&scene.visible_bounds());
+    cam.orbit(-45.0, 35.0);
+    let mut r = SceneRenderer::new(&gpu.device);
+    let textured = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    check_against(&textured, "small_registration_textured.png");
+    // The synthesized texture's blue squares show on the fitted mesh (drawn in front); hiding
+    // the fitted layer shows the scan's red squares instead.
+    let blue = share_like(&textured, [30, 90, 220]);
+    assert!(blue > 0.03, "blue texels of the fitted texture: {blue:.3} of the image");
+    scene.view.layer_mut(Layer::Fitted).visible = false;
+    let scan = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    let (red, blue_scan) = (share_like(&scan, [230, 60, 40]), share_like(&scan, [30, 90, 220]));
+    assert!(red > 0.03 && blue_scan < 0.2 * blue, "scan texture: red {red:.3}, blue {blue_scan:.3}");
+    scene.view.layer_mut(Layer::Fitted).visible = true;
+    // Smooth shading has none of the texture's colours.
+    scene.view.shading = Shading::Smooth;
+    let smooth = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    assert!(share_like(&smooth, [30, 90, 220]) < 0.2 * blue);
+    assert!(compare(&smooth, &textured).0 > (W * H / 20) as usize);
+}
+
+#[test]
+fn the_heatmap_colours_the_fitted_mesh_by_its_distance_to_the_scan() {
+    let Some(gpu) = gpu_or_skip() else { return };
+    let mut scene = small_scene("render-heat");
+    let mut cam = Camera::default();
+    cam.frame(&scene.visible_bounds());
+    let mut r = SceneRenderer::new(&gpu.device);
+    let smooth = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    scene.view.shading = Shading::Heatmap;
+    scene.wait_background();
+    let h = scene.heatmap.clone().expect("computed");
+    assert_eq!(h.geometry_version, scene.geometry_version);
+    let range = scene.heat_range_abs().expect("the range is set from the first heatmap");
+    assert!(range >= h.p95_abs && range <= 2.5 * h.p95_abs, "range {range} vs p95 {}", h.p95_abs);
+    let heat = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    check_against(&heat, "small_registration_heatmap.png");
+    assert!(compare(&smooth, &heat).0 > (W * H / 20) as usize, "the heatmap changes the fitted mesh's colours");
+    // A smaller range turns more of the mesh red.
+    let red_before = share_like(&heat, [237, 48, 39]);
+    scene.view.heat_range_rel = Some(scene.view.heat_range_rel.unwrap() / 4.0);
+    let hotter = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    assert!(share_like(&hotter, [237, 48, 39]) > red_before + 0.01, "red share {red_before:.3} → {:.3}", share_like(&hotter, [237, 48, 39]));
 }

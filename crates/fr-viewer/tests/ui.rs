@@ -5,10 +5,54 @@ mod common;
 use egui_kittest::Harness;
 use egui_kittest::kittest::Queryable;
 use fr_viewer::ViewerApp;
-use fr_viewer::scene::Layer;
+use fr_viewer::scene::{AUTOSAVE_NAME, Layer, RefineOutcome, Shading};
 
 fn harness(dir: Option<std::path::PathBuf>) -> Harness<'static, ViewerApp> {
     Harness::builder().with_size(egui::vec2(1100.0, 800.0)).build_eframe(move |cc| ViewerApp::new(cc, dir))
+}
+
+/// Steps until the background work (refinement re-run, heatmap) is done, then settles.
+fn settle(h: &mut Harness<'static, ViewerApp>) {
+    for _ in 0..5000 {
+        h.step();
+        let busy = h.state().scene.as_ref().is_some_and(|s| s.refine_job.is_some() || (s.view.shading == Shading::Heatmap && s.heatmap_stale()));
+        if !busy {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    h.run();
+}
+
+/// Drags landmark 0 by 20 points to the right in the view.
+fn drag_landmark_0(h: &mut Harness<'static, ViewerApp>) {
+    use egui::vec2;
+    let rect = h.state().view_rect.expect("the view was laid out");
+    let before = h.state().scene.as_ref().unwrap().target_landmarks[0].point();
+    let (x, y, _) = h.state().camera.project(before, rect.width(), rect.height()).unwrap();
+    let p = rect.min + vec2(x, y);
+    h.hover_at(p);
+    h.step();
+    h.drag_at(p);
+    h.step();
+    for k in 1..=10 {
+        h.hover_at(p + vec2(2.0 * k as f32, 0.0));
+        h.step();
+    }
+    h.drop_at(p + vec2(20.0, 0.0));
+}
+
+/// A dropped file, as the window integration gives it.
+#[derive(Debug)]
+struct Dropped(std::path::PathBuf);
+
+impl egui::DroppedFile for Dropped {
+    fn path(&self) -> &std::path::Path {
+        &self.0
+    }
+    fn bytes(&self) -> Result<Vec<u8>, String> {
+        std::fs::read(&self.0).map_err(|e| e.to_string())
+    }
 }
 
 #[test]
@@ -84,7 +128,7 @@ fn dragging_a_landmark_in_the_view_moves_it_and_ctrl_z_undoes_it() {
         h.step();
     }
     h.drop_at(p + vec2(20.0, 0.0));
-    h.run();
+    settle(&mut h);
     {
         let s = h.state().scene.as_ref().unwrap();
         let after = s.target_landmarks[0].point();
@@ -95,10 +139,10 @@ fn dragging_a_landmark_in_the_view_moves_it_and_ctrl_z_undoes_it() {
     }
     // Ctrl+Z undoes, Ctrl+Shift+Z redoes.
     h.key_press_modifiers(Modifiers::COMMAND, Key::Z);
-    h.run();
+    settle(&mut h);
     assert_eq!(h.state().scene.as_ref().unwrap().target_landmarks[0].point(), before);
     h.key_press_modifiers(Modifiers::COMMAND | Modifiers::SHIFT, Key::Z);
-    h.run();
+    settle(&mut h);
     assert!(h.state().scene.as_ref().unwrap().target_landmarks[0].point().distance(before) > 1e-3);
 }
 
@@ -122,4 +166,99 @@ fn the_app_shows_the_offscreen_render_in_its_view() {
     let drawn = (y0..y1).flat_map(|y| (x0..x1).map(move |x| (x, y))).filter(|&(x, y)| img.get_pixel(x, y).0 != bg).count();
     let total = ((x1 - x0) * (y1 - y0)) as usize;
     assert!(drawn > total / 20, "only {drawn} of {total} view pixels show the scene");
+}
+
+#[test]
+fn a_released_drag_autosaves_and_swaps_in_the_refinement_rerun() {
+    let d = common::fresh_dir("ui-rerun");
+    common::write_small_registration(&d);
+    let mut h = harness(Some(d.clone()));
+    h.run();
+    drag_landmark_0(&mut h);
+    h.step();
+    {
+        let s = h.state().scene.as_ref().unwrap();
+        assert!(s.refine_job.is_some(), "the release started the re-run in the background");
+        assert!(d.join(AUTOSAVE_NAME).is_file(), "the release autosaved");
+    }
+    h.get_by_label_contains("Refining");
+    settle(&mut h);
+    let s = h.state().scene.as_ref().unwrap();
+    assert!(matches!(s.refine_outcome, Some(RefineOutcome::Done { .. })), "{:?}", s.refine_outcome);
+    h.get_by_label_contains("Refinement re-run done");
+    // Reopening offers the autosave; Restore brings the edit back.
+    let moved = s.target_landmarks[0].clone();
+    let mut h = harness(Some(d));
+    h.run();
+    h.get_by_label_contains("Unsaved corrections from an earlier session");
+    h.get_by_label("Restore").click();
+    settle(&mut h);
+    let s = h.state().scene.as_ref().unwrap();
+    assert_eq!(s.target_landmarks[0].position, fr_viewer::scene::as_saved(&[moved])[0].position);
+    assert!(s.dirty && s.offered.is_none());
+}
+
+#[test]
+fn shading_modes_and_the_heatmap_figures() {
+    let d = common::fresh_dir("ui-shading");
+    common::write_small_textured_registration(&d);
+    let mut h = harness(Some(d));
+    h.run();
+    assert_eq!(h.state().scene.as_ref().unwrap().view.shading, Shading::Textured);
+    h.get_by_label("Error heatmap").click();
+    settle(&mut h);
+    let s = h.state().scene.as_ref().unwrap();
+    assert_eq!(s.view.shading, Shading::Heatmap);
+    assert!(s.heatmap.is_some() && s.view.heat_range_rel.is_some());
+    h.get_by_label_contains("Distance to the scan: median");
+    h.get_by_label("Smooth").click();
+    h.run();
+    assert_eq!(h.state().scene.as_ref().unwrap().view.shading, Shading::Smooth);
+}
+
+#[test]
+fn a_dropped_folder_or_file_opens_its_registration() {
+    let d = common::fresh_dir("ui-drop");
+    common::write_small_registration(&d);
+    let mut h = harness(None);
+    h.run();
+    assert!(h.state().scene.is_none());
+    // A folder that is not a registration: an error, nothing opened.
+    let bad = common::fresh_dir("ui-drop-bad");
+    h.input_mut().dropped_files.push(std::sync::Arc::new(Dropped(bad)));
+    h.run();
+    assert!(h.state().error.as_deref().is_some_and(|e| e.contains("not a registration folder")), "{:?}", h.state().error);
+    // A file of a registration opens its folder.
+    h.input_mut().dropped_files.push(std::sync::Arc::new(Dropped(d.join("report.json"))));
+    h.run();
+    assert!(h.state().error.is_none(), "{:?}", h.state().error);
+    assert_eq!(h.state().scene.as_ref().unwrap().files.dir, d);
+}
+
+#[test]
+fn closing_with_unsaved_changes_asks_first() {
+    let d = common::fresh_dir("ui-close");
+    common::write_small_registration(&d);
+    let mut h = harness(Some(d.clone()));
+    h.run();
+    // Nothing edited: a close request goes through without a prompt.
+    h.input_mut().viewports.get_mut(&egui::ViewportId::ROOT).unwrap().events.push(egui::ViewportEvent::Close);
+    h.run();
+    assert!(!h.state().confirm_close);
+    drag_landmark_0(&mut h);
+    settle(&mut h);
+    assert!(h.state().scene.as_ref().unwrap().dirty);
+    h.input_mut().viewports.get_mut(&egui::ViewportId::ROOT).unwrap().events.push(egui::ViewportEvent::Close);
+    h.run();
+    assert!(h.state().confirm_close, "the prompt is shown");
+    h.get_by_label_contains("unsaved changes");
+    h.get_by_label("Cancel").click();
+    h.run();
+    assert!(!h.state().confirm_close);
+    h.input_mut().viewports.get_mut(&egui::ViewportId::ROOT).unwrap().events.push(egui::ViewportEvent::Close);
+    h.run();
+    h.get_by_label("Save and close").click();
+    h.run();
+    assert!(!h.state().scene.as_ref().unwrap().dirty);
+    assert!(d.join("landmarks_corrected.json").is_file() && !d.join(AUTOSAVE_NAME).exists());
 }

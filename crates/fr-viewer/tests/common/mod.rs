@@ -105,3 +105,37 @@ pub fn write_small_registration(dir: &Path) {
 pub fn assets() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets")
 }
+
+/// UVs of a grid mesh made by `grid` with `n × n` vertices: `((x + 1) / 2, (y + 1) / 2)`, one
+/// UV per vertex.
+fn grid_uvs(mesh: &mut Mesh, n: usize) {
+    let coords = (0..n * n).map(|k| glam::DVec2::new((k % n) as f64 / (n - 1) as f64, (k / n) as f64 / (n - 1) as f64)).collect();
+    mesh.uv = Some(fr_core::UvChannel { coords, triangles: mesh.triangles.clone() });
+}
+
+/// A checkerboard texture: `cells × cells` squares of `a` and `b`.
+pub fn checker(size: u32, cells: u32, a: [u8; 3], b: [u8; 3]) -> image::RgbaImage {
+    image::RgbaImage::from_fn(size, size, |x, y| {
+        let c = if (x * cells / size + y * cells / size) % 2 == 0 { a } else { b };
+        image::Rgba([c[0], c[1], c[2], 255])
+    })
+}
+
+/// [`write_small_registration`] with textures, as `fr register --texture` leaves it: the scan
+/// with UVs and a `map_Kd` checkerboard (target.mtl, target.png), the source and the fitted mesh
+/// with the source's UVs, and the synthesized texture `texture.png` (a finer checkerboard in
+/// other colours, so the two are told apart).
+pub fn write_small_textured_registration(dir: &Path) {
+    write_small_registration(dir);
+    let read = |n: &str| fr_core::io::read_mesh_default(dir.join(n)).unwrap();
+    let (mut source, mut target, mut fitted) = (read("source.obj"), read("target.obj"), read("registered.obj"));
+    grid_uvs(&mut source, 33);
+    grid_uvs(&mut fitted, 33);
+    grid_uvs(&mut target, 49);
+    checker(256, 8, [230, 60, 40], [250, 230, 200]).save(dir.join("target.png")).unwrap();
+    checker(256, 16, [30, 90, 220], [240, 240, 120]).save(dir.join("texture.png")).unwrap();
+    let mat = |name: &str, tex: &str| fr_core::io::ObjMaterial { name: name.into(), texture_file: Some(tex.into()) };
+    fr_core::io::write_obj(dir.join("target.obj"), &target, Some(&mat("scan", "target.png"))).unwrap();
+    fr_core::io::write_obj(dir.join("source.obj"), &source, None).unwrap();
+    fr_core::io::write_obj(dir.join("registered.obj"), &fitted, Some(&mat("fitted_face", "texture.png"))).unwrap();
+}
