@@ -20,6 +20,14 @@ mod texture;
 #[derive(Parser, Debug)]
 #[command(name = "fr", version, about, long_about = None)]
 struct Cli {
+    /// On error, also print what kind of error it is, the file, the location in it, every cause
+    /// and the outputs this run completed (one item a line, after the one-line message).
+    #[arg(long, global = true)]
+    verbose: bool,
+    /// On error, print one JSON object on stderr instead of the text line:
+    /// {"error": {"kind", "file", "location", "message", "causes", "exit_code", "complete_outputs"}}.
+    #[arg(long, global = true)]
+    json: bool,
     #[command(subcommand)]
     command: Command,
 }
@@ -81,16 +89,48 @@ fn exit_code(e: &anyhow::Error) -> u8 {
     1
 }
 
+/// Where each command writes: the folders to watch, and a file-name prefix when the output is a
+/// file beside others (RIG.json → its folder, names starting with `RIG`).
+fn output_locations(command: &Command) -> Vec<common::Watched> {
+    use common::Watched;
+    let file = |p: &std::path::Path| Watched::file(p);
+    match command {
+        Command::Register(a) => vec![Watched::dir(&a.out)],
+        Command::Demo(d) => vec![Watched::dir(&d.out)],
+        Command::Texture(a) => vec![Watched::dir(&a.out)],
+        Command::TrainMarkers(a) => vec![file(&a.out)],
+        Command::Animate(a) => std::iter::once(file(&a.out)).chain(a.obj_frames.as_deref().map(Watched::dir)).collect(),
+        Command::Retarget(a) => std::iter::once(file(&a.out)).chain(a.obj_frames.as_deref().map(Watched::dir)).collect(),
+    }
+}
+
 fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {
             let code = if e.use_stderr() { 2 } else { 0 };
-            let _ = e.print();
+            if code == 2 && std::env::args().any(|a| a == "--json") {
+                let msg = one_line(&e.render().to_string());
+                let report = common::ErrorReport {
+                    kind: "usage",
+                    file: None,
+                    location: None,
+                    message: msg.clone(),
+                    causes: vec![msg],
+                    exit_code: 2,
+                    complete_outputs: Vec::new(),
+                };
+                eprintln!("{}", report.to_json());
+            } else {
+                let _ = e.print();
+            }
             return ExitCode::from(code);
         }
     };
     let started = Instant::now();
+    let style = common::ErrorStyle { verbose: cli.verbose, json: cli.json };
+    let watch = std::sync::Arc::new(common::OutputWatch::new(output_locations(&cli.command)));
+    common::on_interrupt(watch.clone(), style);
     let result = match cli.command {
         Command::Register(args) => register::run(&args, started),
         Command::Demo(d) => demo(&d, started),
@@ -102,12 +142,40 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            // One readable line: the outermost context, then the root cause.
-            let msg: Vec<String> = e.chain().map(|c| c.to_string()).collect();
-            eprintln!("fr: error: {}", dedup_chain(&msg));
-            ExitCode::from(exit_code(&e))
+            watch.remove_temporaries();
+            let code = exit_code(&e);
+            let report = error_report(&e, code, watch.complete_outputs());
+            report.print(style);
+            ExitCode::from(code)
         }
     }
+}
+
+/// The error as a report: its kind, file and location from fr-core's typed error when the chain
+/// holds one, the one-line message, every cause.
+fn error_report(e: &anyhow::Error, exit_code: u8, complete_outputs: Vec<String>) -> common::ErrorReport {
+    let causes: Vec<String> = e.chain().map(|c| one_line(&c.to_string())).collect();
+    let typed = e.chain().find_map(|c| c.downcast_ref::<fr_core::Error>());
+    let usage = e.chain().any(|c| c.downcast_ref::<common::UsageError>().is_some());
+    common::ErrorReport {
+        kind: match typed {
+            Some(t) => t.kind(),
+            None if usage => "usage",
+            None => "runtime",
+        },
+        file: typed.map(|t| t.subject()),
+        location: typed.and_then(|t| t.location().map(str::to_string)),
+        message: dedup_chain(&causes),
+        causes,
+        exit_code,
+        complete_outputs,
+    }
+}
+
+/// A message on one line: line breaks and tabs (some libraries' messages carry them) become
+/// spaces, runs of spaces one.
+fn one_line(s: &str) -> String {
+    s.split_whitespace().collect::<Vec<_>>().join(" ")
 }
 
 /// Joins an error chain into one line, dropping causes already contained in the message before.

@@ -93,6 +93,43 @@ impl Error {
             || matches!(self, Error::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound || source.kind() == std::io::ErrorKind::PermissionDenied)
     }
 
+    /// The variant as a stable lowercase word, for machine-readable output: `io`, `parse`,
+    /// `invalid_mesh`, `invalid_landmarks`, `invalid_regions`, `invalid_input`,
+    /// `limit_exceeded`, `numerical`.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Error::Io { .. } => "io",
+            Error::Parse { .. } => "parse",
+            Error::InvalidMesh { .. } => "invalid_mesh",
+            Error::InvalidLandmarks { .. } => "invalid_landmarks",
+            Error::InvalidRegions { .. } => "invalid_regions",
+            Error::InvalidInput { .. } => "invalid_input",
+            Error::LimitExceeded { .. } => "limit_exceeded",
+            Error::Numerical { .. } => "numerical",
+        }
+    }
+
+    /// What the error is about: the file (or the named input / stage) it names.
+    pub fn subject(&self) -> String {
+        match self {
+            Error::Io { path, .. } | Error::Parse { path, .. } => path.display().to_string(),
+            Error::InvalidMesh { what, .. }
+            | Error::InvalidLandmarks { what, .. }
+            | Error::InvalidRegions { what, .. }
+            | Error::InvalidInput { what, .. }
+            | Error::LimitExceeded { what, .. } => what.clone(),
+            Error::Numerical { stage, .. } => stage.clone(),
+        }
+    }
+
+    /// Where in the file, when known (parse errors).
+    pub fn location(&self) -> Option<&str> {
+        match self {
+            Error::Parse { location, .. } => location.as_deref(),
+            _ => None,
+        }
+    }
+
     /// Shorthand for [`Error::Parse`].
     pub fn parse(path: impl Into<PathBuf>, location: Option<String>, message: impl Into<String>) -> Self {
         Error::Parse { path: path.into(), location, message: message.into() }

@@ -7,6 +7,7 @@
 //! | --- | --- |
 //! | [`mesh`] | the triangle mesh with its own UV indices |
 //! | [`io`] | OBJ/MTL, glTF/GLB, PLY, landmark JSON, atomic writes (the only module doing file I/O) |
+//! | [`clean`] | cleaning a scan: duplicate vertices, degenerate triangles, noise pieces, orientation |
 //! | [`spatial`] | k-d tree over points (kiddo) |
 //! | [`bvh`] | BVH over triangles: closest points and ray casts |
 //! | [`rigid`] | SVD rigid / similarity fit (Kabsch, Umeyama) |
@@ -30,6 +31,7 @@ pub mod animation;
 pub mod bvh;
 pub mod error;
 pub mod icp;
+pub mod clean;
 pub mod io;
 pub mod landmarks;
 pub mod mesh;

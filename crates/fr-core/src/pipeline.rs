@@ -13,6 +13,7 @@ use serde::Serialize;
 use crate::align::{self, AlignParams, Alignment};
 use crate::bvh::Bvh;
 use crate::icp::{self, Cloud, IcpParams, IcpTarget};
+use crate::clean::{self, CleanParams, CleanReport};
 use crate::landmarks::{self, LandmarkMatch, LandmarkSearchParams, SourceLandmark, TargetLandmark};
 use crate::metrics::{self, ErrorStats};
 use crate::refine::{self, RefineParams, RefineStage, RefineTarget};
@@ -38,6 +39,9 @@ pub struct RegisterParams {
     /// Seed or refined. Default refined.
     pub mode: Mode,
     /// Automatic alignment (used when no target landmarks are given).
+    /// Cleaning of the target before anything else (duplicate vertices, degenerate triangles,
+    /// noise pieces, orientation). Default: on, see [`CleanParams`].
+    pub clean: CleanParams,
     pub align: AlignParams,
     /// Similarity ICP polishing a landmark-based alignment (lengths relative to the target
     /// diagonal). Default: 50 iterations, symmetric, pairs on either border dropped, 10 %
@@ -68,6 +72,7 @@ impl Default for RegisterParams {
                 trim_fraction: 0.1,
                 max_correspondence_distance: Some(0.1),
                 max_normal_angle: Some(60f64.to_radians()),
+            clean: CleanParams::default(),
                 estimate_scale: true,
                 symmetric: true,
                 reject_border: true,
@@ -176,6 +181,9 @@ pub struct RegisterReport {
     pub earlier_passes: Vec<PassReport>,
     /// The similarity the last pass's landmark search started from.
     pub final_target_from_source: crate::rigid::Similarity,
+    /// What cleaning the target did (the counts above are the input's; the registration used
+    /// the cleaned mesh).
+    pub cleaning: CleanReport,
     /// Landmark stage summary (last pass).
     pub landmark_summary: LandmarkSummary,
     /// Every landmark's match, residual and confidence.
@@ -265,7 +273,10 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
     let mut clock = Clock { timings: Vec::new(), t: Instant::now(), progress };
     let mut skipped = Vec::new();
     let source = input.source;
-    let target = input.target;
+    clock.start("clean");
+    let cleaned = clean::clean(input.target, &params.clean, &names.target)?;
+    clock.stop("clean");
+    let target = &cleaned.mesh;
     let diag = target.bounds().diagonal();
 
     clock.start("spatial_index");
@@ -396,8 +407,9 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
         params: params.clone(),
         source_vertices: source.positions.len(),
         source_triangles: source.triangles.len(),
-        target_vertices: target.positions.len(),
-        target_triangles: target.triangles.len(),
+        target_vertices: input.target.positions.len(),
+        target_triangles: input.target.triangles.len(),
+        cleaning: cleaned.report,
         target_diagonal: diag,
         alignment,
         earlier_passes: pass_reports,

@@ -223,7 +223,8 @@ impl<'b> Doc<'b> {
         }
         let rel = String::from_utf8_lossy(&percent_decode(uri)).into_owned();
         let file = self.dir.join(rel);
-        Ok((None, read_limited(&file, self.limits.max_file_bytes)?))
+        let bytes = read_limited(&file, self.limits.max_file_bytes).map_err(|e| self.err(format!("{what}: cannot load `{uri}`: {e}")))?;
+        Ok((None, bytes))
     }
 
     /// The bytes of buffer view `index` and its stride.
@@ -272,24 +273,21 @@ impl<'b> Doc<'b> {
         let count = acc.count.0 as usize;
         let csize = comp.size();
         let elem = csize * dims;
-        let mut out = vec![0.0f64; count * dims];
-        if let Some(vi) = acc.buffer_view {
-            let (data, stride) = self.view(vi.value(), &what)?;
-            let stride = stride.unwrap_or(elem);
-            if stride < elem {
-                return Err(self.err(format!("{what}: byteStride {stride} is smaller than an element ({elem} bytes)")));
-            }
-            let off = acc.byte_offset.map_or(0, |o| o.0) as u128;
-            if count > 0 {
-                let need = off + stride as u128 * (count as u128 - 1) + elem as u128;
-                if need > data.len() as u128 {
-                    return Err(self.err(format!("{what}: {count} elements need {need} bytes, but its buffer view has {}", data.len())));
+        // The bytes the count needs are checked against the buffer view before the output is
+        // allocated, so a small file cannot make it allocate for a count it does not hold.
+        let view = match acc.buffer_view {
+            Some(vi) => {
+                let (data, stride) = self.view(vi.value(), &what)?;
+                let stride = stride.unwrap_or(elem);
+                if stride < elem {
+                    return Err(self.err(format!("{what}: byteStride {stride} is smaller than an element ({elem} bytes)")));
                 }
-                let off = off as usize;
-                for (i, dst) in out.chunks_exact_mut(dims).enumerate() {
-                    let base = off + i * stride;
-                    let src = data.get(base..base + elem).unwrap_or(&[]);
-                    decode(comp, acc.normalized, src, dst);
+                let off = acc.byte_offset.map_or(0, |o| o.0) as u128;
+                if count > 0 {
+                    let need = off + stride as u128 * (count as u128 - 1) + elem as u128;
+                    if need > data.len() as u128 {
+                        return Err(self.err(format!("{what}: {count} elements need {need} bytes, but its buffer view has {}", data.len())));
+                    }
                 }
             }
         }
@@ -302,6 +300,18 @@ impl<'b> Doc<'b> {
             let icomp = match sparse.indices.component_type {
                 Checked::Valid(json::accessor::IndexComponentType(c @ (ComponentType::U8 | ComponentType::U16 | ComponentType::U32))) => c,
                 _ => return Err(self.err(format!("{what}: invalid sparse index componentType"))),
+                Some((data, stride, off as usize))
+            }
+            None => None,
+        };
+        let mut out = vec![0.0f64; count * dims];
+        if let Some((data, stride, off)) = view
+            && count > 0
+        {
+            for (i, dst) in out.chunks_exact_mut(dims).enumerate() {
+                let base = off + i * stride;
+                let src = data.get(base..base + elem).unwrap_or(&[]);
+                decode(comp, acc.normalized, src, dst);
             };
             let (idata, _) = self.view(sparse.indices.buffer_view.value(), &what)?;
             let (vdata, _) = self.view(sparse.values.buffer_view.value(), &what)?;
@@ -461,6 +471,8 @@ impl<'b> Doc<'b> {
                 };
                 targets.push(d);
             }
+            let n_t = p.targets.as_ref().map_or(0, Vec::len) as u64;
+            check_limit(self.path, &format!("{what} morph target values (targets × vertices)"), n_t.saturating_mul(n as u64), self.limits.max_morph_values)?;
         }
         let texture = self.texture(p)?;
         Ok(Some(Prim { positions, uv, triangles, targets, texture }))
@@ -602,6 +614,12 @@ impl<'b> Doc<'b> {
                                 let delta = p.targets.get(ti).and_then(|tv| tv.get(v)).copied().unwrap_or(DVec3::ZERO);
                                 *slot = Some(if identity { delta } else { lin * delta });
                             }
+                check_limit(
+                    self.path,
+                    "morph target values (targets × vertices)",
+                    (t as u64).saturating_mul((base + n_welded) as u64),
+                    self.limits.max_morph_values,
+                )?;
                             k += 1;
                         }
                     }

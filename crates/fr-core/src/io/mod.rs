@@ -73,11 +73,21 @@ pub struct Limits {
     pub max_image_pixels: u64,
     /// Largest width or height of a decoded image, in pixels. Default 32768.
     pub max_image_dimension: u32,
+    /// Most morph-target values in a glTF file: targets × vertices (each value a 3-vector).
+    /// Default 50 million (e.g. 500 targets on a 100 000-vertex mesh).
+    pub max_morph_values: u64,
 }
 
 impl Default for Limits {
     fn default() -> Self {
-        Limits { max_file_bytes: 2 << 30, max_vertices: 50_000_000, max_triangles: 100_000_000, max_image_pixels: 16384 * 16384, max_image_dimension: 32768 }
+        Limits {
+            max_file_bytes: 2 << 30,
+            max_vertices: 50_000_000,
+            max_triangles: 100_000_000,
+            max_image_pixels: 16384 * 16384,
+            max_image_dimension: 32768,
+            max_morph_values: 50_000_000,
+        }
     }
 }
 

@@ -83,6 +83,12 @@ impl PropertyAccess for Row {
     }
 }
 
+/// The first line of a message (`ply-rs-bw` appends the offending text and a parser dump on
+/// further lines; fr's errors are one line).
+fn first_line(msg: &str) -> String {
+    msg.lines().map(str::trim).find(|l| !l.is_empty()).unwrap_or("malformed PLY").to_string()
+}
+
 fn scalar_size(t: &ScalarType) -> u64 {
     match t {
         ScalarType::Char | ScalarType::UChar => 1,
@@ -116,7 +122,7 @@ pub(super) fn read_ply(path: &Path, limits: &Limits) -> Result<Mesh> {
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let mut reader = Reader::new(BufReader::new(file));
     let parser = Parser::<Row>::new();
-    let header = parser.read_header(&mut reader).map_err(|e| Error::parse(path, Some("header".to_string()), e.to_string()))?;
+    let header = parser.read_header(&mut reader).map_err(|e| Error::parse(path, Some("header".to_string()), first_line(&e.to_string())))?;
 
     // Counts and plausibility, before any body is read.
     let Some(vdef) = header.elements.get("vertex") else {
@@ -185,7 +191,7 @@ pub(super) fn read_ply(path: &Path, limits: &Limits) -> Result<Mesh> {
                 if e.kind() == std::io::ErrorKind::UnexpectedEof {
                     Error::parse(path, location(), "unexpected end of file (truncated body)")
                 } else {
-                    Error::parse(path, location(), e.to_string())
+                    Error::parse(path, location(), first_line(&e.to_string()))
                 }
             })?;
             match name.as_str() {

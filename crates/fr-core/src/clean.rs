@@ -1,0 +1,528 @@
+//! Cleaning a scanned target before registration: the degenerate geometry real scans have.
+//!
+//! Steps, in order (each counted in [`CleanReport`]):
+//! 1. **Merge duplicate vertices**: vertices closer than `merge_distance · D` (D = the bounding-box
+//!    diagonal) are one vertex; the lowest index of a cluster is kept, so the result does not
+//!    depend on thread counts or hash order.
+//! 2. **Drop degenerate triangles**: triangles that repeat a vertex (after merging), repeat
+//!    another triangle's three vertices, or whose quality
+//!    q = 4√3 · area / (‖e₀‖² + ‖e₁‖² + ‖e₂‖²)   (1 for an equilateral triangle, 0 for a flat one)
+//!    is below `min_quality` (zero-area and sliver triangles).
+//! 3. **Drop small pieces**: connected pieces (triangles sharing a vertex) whose area is below
+//!    `min_piece_area_fraction` of the largest piece's area (floating scan noise), and the
+//!    vertices no kept triangle uses (stray points).
+//! 4. **Orient consistently**: in each piece, triangles are flipped to agree with their
+//!    neighbours across manifold edges (breadth first from the piece's first triangle; the
+//!    orientation of the majority wins), so normals are not flipped patch by patch.
+//! 5. **Report** what remains that cannot be repaired here: non-manifold edges (used by three or
+//!    more triangles), border loops and holes (every loop but a piece's outer edge: its longest
+//!    loop when that is at least as long as the piece's bounding-box diagonal).
+//!
+//! The UV channel and the texture travel with the triangles. Vertex ids change (merged and
+//! dropped vertices); [`Cleaned::vertex_map`] gives each input vertex's new id.
+
+use std::collections::{HashMap, VecDeque};
+
+use glam::DVec3;
+use serde::Serialize;
+
+use crate::spatial::PointTree;
+use crate::{Error, Mesh, Result, UvChannel};
+
+/// Parameters of [`clean`].
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CleanParams {
+    /// Run the cleaning at all. Default true.
+    pub enabled: bool,
+    /// Vertices closer than this (relative to the bounding-box diagonal) are merged; 0 merges
+    /// only bit-identical positions. Default 1e-7.
+    pub merge_distance: f64,
+    /// Triangles of quality q (see the module doc; 1 = equilateral) below this are dropped as
+    /// zero-area or sliver triangles. Default 1e-3 (a triangle about 2000 times longer than high).
+    pub min_quality: f64,
+    /// Connected pieces with less area than this fraction of the largest piece are dropped as
+    /// noise. Default 0.01.
+    pub min_piece_area_fraction: f64,
+    /// Make triangle orientation consistent within each piece. Default true.
+    pub orient: bool,
+}
+
+impl Default for CleanParams {
+    fn default() -> Self {
+        CleanParams { enabled: true, merge_distance: 1e-7, min_quality: 1e-3, min_piece_area_fraction: 0.01, orient: true }
+    }
+}
+
+/// What [`clean`] did and found.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct CleanReport {
+    /// False when cleaning was disabled (then every count is 0 and the mesh is unchanged).
+    pub enabled: bool,
+    /// Input vertex count.
+    pub input_vertices: usize,
+    /// Input triangle count.
+    pub input_triangles: usize,
+    /// Vertices merged into another (duplicates).
+    pub merged_vertices: usize,
+    /// Triangles dropped because they repeat a vertex (after merging).
+    pub repeated_vertex_triangles: usize,
+    /// Triangles dropped because another triangle has the same three vertices.
+    pub duplicate_triangles: usize,
+    /// Triangles dropped for zero area (q = 0).
+    pub zero_area_triangles: usize,
+    /// Triangles dropped as slivers (0 < q < `min_quality`).
+    pub sliver_triangles: usize,
+    /// Connected pieces before dropping small ones.
+    pub pieces: usize,
+    /// Pieces dropped as noise.
+    pub dropped_pieces: usize,
+    /// Triangles in the dropped pieces.
+    pub dropped_piece_triangles: usize,
+    /// Vertices no kept triangle uses (stray points, dropped pieces), removed.
+    pub unreferenced_vertices: usize,
+    /// Triangles flipped to agree with their neighbours.
+    pub flipped_triangles: usize,
+    /// Edges used by three or more triangles in the result (left as they are; the pipeline
+    /// treats their vertices as border).
+    pub non_manifold_edges: usize,
+    /// Closed border loops in the result.
+    pub border_loops: usize,
+    /// Border loops that are holes: every loop but each piece's outer edge (its longest loop,
+    /// when at least as long as the piece's bounding-box diagonal; a closed scan has none).
+    pub holes: usize,
+    /// Output vertex count.
+    pub output_vertices: usize,
+    /// Output triangle count.
+    pub output_triangles: usize,
+}
+
+impl CleanReport {
+    /// True when the cleaning changed the mesh.
+    pub fn changed(&self) -> bool {
+        self.input_vertices != self.output_vertices || self.input_triangles != self.output_triangles || self.flipped_triangles > 0
+    }
+}
+
+/// The cleaned mesh and what was done.
+#[derive(Debug, Clone)]
+pub struct Cleaned {
+    /// The cleaned mesh.
+    pub mesh: Mesh,
+    /// For each input vertex, its id in the cleaned mesh (`None`: dropped).
+    pub vertex_map: Vec<Option<u32>>,
+    /// What was done.
+    pub report: CleanReport,
+}
+
+/// Triangle quality 4√3 · area / Σ‖e‖² (1 equilateral, 0 flat); 0 for a triangle of zero size.
+pub fn triangle_quality(a: DVec3, b: DVec3, c: DVec3) -> f64 {
+    let area = 0.5 * (b - a).cross(c - a).length();
+    let s = (b - a).length_squared() + (c - b).length_squared() + (a - c).length_squared();
+    if s > 0.0 && area.is_finite() { 4.0 * 3f64.sqrt() * area / s } else { 0.0 }
+}
+
+/// Cleans `mesh` (see the module doc). `what` names the mesh in errors: an error is returned
+/// only when nothing usable is left (every triangle degenerate).
+pub fn clean(mesh: &Mesh, params: &CleanParams, what: &str) -> Result<Cleaned> {
+    let n = mesh.positions.len();
+    let mut report = CleanReport { enabled: params.enabled, input_vertices: n, input_triangles: mesh.triangles.len(), ..Default::default() };
+    if !params.enabled {
+        report.output_vertices = n;
+        report.output_triangles = mesh.triangles.len();
+        return Ok(Cleaned { mesh: mesh.clone(), vertex_map: (0..n as u32).map(Some).collect(), report });
+    }
+    mesh.validate(what)?;
+    let diag = mesh.bounds().diagonal();
+
+    // 1. Merge: each vertex → the lowest index within the merge radius (representatives only).
+    let mut rep: Vec<u32> = (0..n as u32).collect();
+    let radius = params.merge_distance.max(0.0) * diag;
+    if radius > 0.0 {
+        let tree = PointTree::new(&mesh.positions);
+        for i in 0..n {
+            if rep[i] != i as u32 {
+                continue;
+            }
+            for j in tree.within(mesh.positions[i], radius) {
+                let j = j as usize;
+                if j > i && rep[j] == j as u32 {
+                    rep[j] = i as u32;
+                }
+            }
+        }
+    } else {
+        let mut first: HashMap<[u64; 3], u32> = HashMap::with_capacity(n);
+        for (i, p) in mesh.positions.iter().enumerate() {
+            let key = p.to_array().map(|x| if x == 0.0 { 0 } else { x.to_bits() });
+            rep[i] = *first.entry(key).or_insert(i as u32);
+        }
+    }
+    report.merged_vertices = rep.iter().enumerate().filter(|&(i, &r)| r != i as u32).count();
+
+    // 2. Degenerate and duplicate triangles.
+    let mut keep: Vec<usize> = Vec::with_capacity(mesh.triangles.len());
+    let mut tris: Vec<[u32; 3]> = Vec::with_capacity(mesh.triangles.len());
+    let mut seen: HashMap<[u32; 3], usize> = HashMap::with_capacity(mesh.triangles.len());
+    for (f, t) in mesh.triangles.iter().enumerate() {
+        let t = t.map(|i| rep[i as usize]);
+        if t[0] == t[1] || t[1] == t[2] || t[0] == t[2] {
+            report.repeated_vertex_triangles += 1;
+            continue;
+        }
+        let q = triangle_quality(mesh.positions[t[0] as usize], mesh.positions[t[1] as usize], mesh.positions[t[2] as usize]);
+        if q <= 0.0 {
+            report.zero_area_triangles += 1;
+            continue;
+        }
+        if q < params.min_quality {
+            report.sliver_triangles += 1;
+            continue;
+        }
+        let mut key = t;
+        key.sort_unstable();
+        if seen.insert(key, f).is_some() {
+            report.duplicate_triangles += 1;
+            continue;
+        }
+        keep.push(f);
+        tris.push(t);
+    }
+    if tris.is_empty() {
+        return Err(Error::mesh(what, format!("every one of its {} triangles is degenerate (zero area, sliver or repeated vertex)", mesh.triangles.len())));
+    }
+
+    // 3. Pieces: union-find over triangles sharing a vertex.
+    let mut parent: Vec<u32> = (0..n as u32).collect();
+    fn find(parent: &mut [u32], mut x: u32) -> u32 {
+        while parent[x as usize] != x {
+            let g = parent[parent[x as usize] as usize];
+            parent[x as usize] = g;
+            x = g;
+        }
+        x
+    }
+    for t in &tris {
+        let a = find(&mut parent, t[0]);
+        for &v in &t[1..] {
+            let b = find(&mut parent, v);
+            if a != b {
+                let (lo, hi) = if a < b { (a, b) } else { (b, a) };
+                parent[hi as usize] = lo;
+            }
+        }
+    }
+    let mut piece_of_root: HashMap<u32, usize> = HashMap::new();
+    let mut piece_area: Vec<f64> = Vec::new();
+    let mut tri_piece: Vec<usize> = Vec::with_capacity(tris.len());
+    for t in &tris {
+        let root = find(&mut parent, t[0]);
+        let next = piece_area.len();
+        let p = *piece_of_root.entry(root).or_insert(next);
+        if p == next {
+            piece_area.push(0.0);
+        }
+        let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
+        piece_area[p] += 0.5 * (b - a).cross(c - a).length();
+        tri_piece.push(p);
+    }
+    report.pieces = piece_area.len();
+    let largest = piece_area.iter().cloned().fold(0.0, f64::max);
+    let keep_piece: Vec<bool> = piece_area.iter().map(|&a| a >= params.min_piece_area_fraction * largest).collect();
+    report.dropped_pieces = keep_piece.iter().filter(|&&k| !k).count();
+    let mut kept_faces: Vec<usize> = Vec::with_capacity(tris.len());
+    let mut kept_tris: Vec<[u32; 3]> = Vec::with_capacity(tris.len());
+    let mut kept_piece: Vec<usize> = Vec::with_capacity(tris.len());
+    for ((&f, &t), &p) in keep.iter().zip(&tris).zip(&tri_piece) {
+        if keep_piece[p] {
+            kept_faces.push(f);
+            kept_tris.push(t);
+            kept_piece.push(p);
+        } else {
+            report.dropped_piece_triangles += 1;
+        }
+    }
+
+    // Compact the vertices: used representatives, in input order.
+    let mut used = vec![false; n];
+    for t in &kept_tris {
+        for &v in t {
+            used[v as usize] = true;
+        }
+    }
+    let mut new_id: Vec<Option<u32>> = vec![None; n];
+    let mut positions = Vec::new();
+    for i in 0..n {
+        if used[i] {
+            new_id[i] = Some(positions.len() as u32);
+            positions.push(mesh.positions[i]);
+        }
+    }
+    let vertex_map: Vec<Option<u32>> = (0..n).map(|i| new_id[rep[i] as usize]).collect();
+    report.unreferenced_vertices = (0..n).filter(|&i| rep[i] == i as u32 && !used[i]).count();
+    let mut triangles: Vec<[u32; 3]> = kept_tris.iter().map(|t| t.map(|v| new_id[v as usize].unwrap_or(0))).collect();
+    let mut uv = mesh.uv.as_ref().map(|uv| UvChannel { coords: uv.coords.clone(), triangles: kept_faces.iter().map(|&f| uv.triangles[f]).collect() });
+
+    // 4. Orientation, 5. edge statistics.
+    let edges = edge_map(&triangles);
+    if params.orient {
+        let flip = orientation_flips(&triangles, &edges, &kept_piece);
+        for (f, &fl) in flip.iter().enumerate() {
+            if fl {
+                triangles[f].swap(1, 2);
+                if let Some(uv) = uv.as_mut() {
+                    uv.triangles[f].swap(1, 2);
+                }
+                report.flipped_triangles += 1;
+            }
+        }
+    }
+    report.non_manifold_edges = edges.values().filter(|fs| fs.len() > 2).count();
+    let (loops, holes) = border_loops(&positions, &edges, &kept_piece);
+    report.border_loops = loops;
+    report.holes = holes;
+    report.output_vertices = positions.len();
+    report.output_triangles = triangles.len();
+    let out = Mesh { positions, triangles, uv, texture: mesh.texture.clone() };
+    out.validate(what)?;
+    Ok(Cleaned { mesh: out, vertex_map, report })
+}
+
+/// Undirected edge (lo, hi) → the triangles using it, in triangle order.
+fn edge_map(triangles: &[[u32; 3]]) -> HashMap<(u32, u32), Vec<u32>> {
+    let mut m: HashMap<(u32, u32), Vec<u32>> = HashMap::with_capacity(triangles.len() * 2);
+    for (f, t) in triangles.iter().enumerate() {
+        for k in 0..3 {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            m.entry((a.min(b), a.max(b))).or_default().push(f as u32);
+        }
+    }
+    m
+}
+
+/// True when triangle `t` runs along the edge a → b (in its own winding).
+fn runs(t: &[u32; 3], a: u32, b: u32) -> bool {
+    (0..3).any(|k| t[k] == a && t[(k + 1) % 3] == b)
+}
+
+/// Which triangles to flip so that neighbours across manifold edges wind consistently: breadth
+/// first from the lowest triangle of each unvisited patch, then, per piece, the minority
+/// orientation is the one flipped.
+fn orientation_flips(triangles: &[[u32; 3]], edges: &HashMap<(u32, u32), Vec<u32>>, piece: &[usize]) -> Vec<bool> {
+    let nf = triangles.len();
+    let mut flip = vec![false; nf];
+    let mut visited = vec![false; nf];
+    let mut patches: Vec<(usize, Vec<u32>)> = Vec::new();
+    for seed in 0..nf {
+        if visited[seed] {
+            continue;
+        }
+        visited[seed] = true;
+        let mut members = vec![seed as u32];
+        let mut queue = VecDeque::from([seed as u32]);
+        while let Some(f) = queue.pop_front() {
+            let t = triangles[f as usize];
+            let ft = if flip[f as usize] { [t[0], t[2], t[1]] } else { t };
+            for k in 0..3 {
+                let (a, b) = (ft[k], ft[(k + 1) % 3]);
+                let Some(fs) = edges.get(&(a.min(b), a.max(b))) else { continue };
+                if fs.len() != 2 {
+                    continue;
+                }
+                let g = if fs[0] == f { fs[1] } else { fs[0] };
+                if visited[g as usize] {
+                    continue;
+                }
+                visited[g as usize] = true;
+                // Consistent neighbours run the shared edge the other way: b → a.
+                flip[g as usize] = runs(&triangles[g as usize], a, b);
+                members.push(g);
+                queue.push_back(g);
+            }
+        }
+        patches.push((piece[seed], members));
+    }
+    // Per piece: keep the orientation most triangles already have.
+    let mut flipped_in_piece: HashMap<usize, (usize, usize)> = HashMap::new();
+    for (p, members) in &patches {
+        let e = flipped_in_piece.entry(*p).or_default();
+        e.0 += members.iter().filter(|&&f| flip[f as usize]).count();
+        e.1 += members.len();
+    }
+    for (p, members) in &patches {
+        let (flipped, total) = flipped_in_piece[p];
+        if 2 * flipped > total {
+            for &f in members {
+                flip[f as usize] = !flip[f as usize];
+            }
+        }
+    }
+    flip
+}
+
+/// (border loops, holes). A loop is a connected set of border edges (edges of one triangle).
+/// Each piece's longest loop is its outer edge when it is at least as long as the piece's
+/// bounding-box diagonal (the rim of any open sheet is); every other loop is a hole. (A closed
+/// scan with one hole has one short loop: a hole, not an edge.)
+fn border_loops(positions: &[DVec3], edges: &HashMap<(u32, u32), Vec<u32>>, piece: &[usize]) -> (usize, usize) {
+    let n = positions.len();
+    let mut nbr: Vec<Vec<u32>> = vec![Vec::new(); n];
+    let mut border_edges: Vec<(u32, u32, usize)> = edges.iter().filter(|(_, fs)| fs.len() == 1).map(|(&(a, b), fs)| (a, b, piece[fs[0] as usize])).collect();
+    border_edges.sort_unstable();
+    for &(a, b, _) in &border_edges {
+        nbr[a as usize].push(b);
+        nbr[b as usize].push(a);
+    }
+    // Components of the border graph, their lengths and pieces.
+    let mut comp = vec![u32::MAX; n];
+    let mut loops: Vec<(usize, f64)> = Vec::new(); // (piece, length)
+    for &(a, _, p) in &border_edges {
+        if comp[a as usize] != u32::MAX {
+            continue;
+        }
+        let c = loops.len() as u32;
+        let mut stack = vec![a];
+        comp[a as usize] = c;
+        while let Some(v) = stack.pop() {
+            for &w in &nbr[v as usize] {
+                if comp[w as usize] == u32::MAX {
+                    comp[w as usize] = c;
+                    stack.push(w);
+                }
+            }
+        }
+        loops.push((p, 0.0));
+    }
+    for &(a, b, _) in &border_edges {
+        loops[comp[a as usize] as usize].1 += positions[a as usize].distance(positions[b as usize]);
+    }
+    // Piece bounding boxes (over border vertices' pieces: every vertex of a piece's triangles).
+    let mut boxes: HashMap<usize, crate::Aabb> = HashMap::new();
+    for (f, fs) in edges.iter() {
+        let p = piece[fs[0] as usize];
+        let b = boxes.entry(p).or_insert(crate::Aabb::EMPTY);
+        *b = b.grow(positions[f.0 as usize]).grow(positions[f.1 as usize]);
+    }
+    let mut longest: HashMap<usize, usize> = HashMap::new();
+    for (i, &(p, len)) in loops.iter().enumerate() {
+        let e = longest.entry(p).or_insert(i);
+        if len > loops[*e].1 {
+            *e = i;
+        }
+    }
+    let outer = longest.iter().filter(|&(p, &i)| loops[i].1 >= boxes.get(p).map_or(0.0, |b| b.diagonal())).count();
+    (loops.len(), loops.len() - outer)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A (k+1)×(k+1) vertex grid in the unit square, two triangles per cell, counter-clockwise.
+    fn grid(k: usize) -> Mesh {
+        let mut positions = Vec::new();
+        for j in 0..=k {
+            for i in 0..=k {
+                positions.push(DVec3::new(i as f64 / k as f64, j as f64 / k as f64, 0.0));
+            }
+        }
+        let w = (k + 1) as u32;
+        let mut triangles = Vec::new();
+        for j in 0..k as u32 {
+            for i in 0..k as u32 {
+                let a = j * w + i;
+                triangles.push([a, a + 1, a + w + 1]);
+                triangles.push([a, a + w + 1, a + w]);
+            }
+        }
+        Mesh::new(positions, triangles)
+    }
+
+    #[test]
+    fn clean_grid_is_unchanged() {
+        let g = grid(4);
+        let c = clean(&g, &CleanParams::default(), "grid").unwrap();
+        assert!(!c.report.changed(), "{:?}", c.report);
+        assert_eq!(c.mesh.positions, g.positions);
+        assert_eq!(c.mesh.triangles, g.triangles);
+        assert_eq!((c.report.border_loops, c.report.holes, c.report.pieces), (1, 0, 1));
+    }
+
+    #[test]
+    fn repairs_duplicates_degenerates_noise_and_flips() {
+        let mut g = grid(6);
+        let n0 = g.positions.len() as u32;
+        // A duplicate of vertex 8 used by one triangle: a crack the merge closes.
+        g.positions.push(g.positions[8]);
+        let t = g.triangles.iter().position(|t| t.contains(&8)).unwrap();
+        for v in g.triangles[t].iter_mut() {
+            if *v == 8 {
+                *v = n0;
+            }
+        }
+        // Degenerates: a repeated vertex, a collinear triple, a sliver, a duplicate triangle.
+        g.positions.push(DVec3::new(0.5 / 6.0, 0.0, 0.0)); // on the edge 0–1
+        g.positions.push(DVec3::new(0.5 / 6.0, 1e-6, 0.0)); // just off it
+        g.triangles.push([3, 3, 4]);
+        g.triangles.push([0, 1, n0 + 1]);
+        g.triangles.push([0, 1, n0 + 2]);
+        g.triangles.push(g.triangles[5]);
+        // A flipped triangle.
+        g.triangles[10].swap(1, 2);
+        // A floating noise triangle far away, and a stray point.
+        let m = g.positions.len() as u32;
+        g.positions.extend([DVec3::new(3.0, 3.0, 0.0), DVec3::new(3.01, 3.0, 0.0), DVec3::new(3.0, 3.01, 0.0), DVec3::new(-2.0, 0.0, 0.0)]);
+        g.triangles.push([m, m + 1, m + 2]);
+
+        let c = clean(&g, &CleanParams::default(), "grid").unwrap();
+        let r = &c.report;
+        assert_eq!(r.merged_vertices, 1, "{r:?}");
+        assert_eq!(r.repeated_vertex_triangles, 1, "{r:?}");
+        assert_eq!(r.zero_area_triangles, 1, "{r:?}");
+        assert_eq!(r.sliver_triangles, 1, "{r:?}");
+        assert_eq!(r.duplicate_triangles, 1, "{r:?}");
+        assert_eq!((r.pieces, r.dropped_pieces, r.dropped_piece_triangles), (2, 1, 1), "{r:?}");
+        // The stray point, the two degenerate helpers, the noise triangle's three corners.
+        assert_eq!(r.unreferenced_vertices, 6, "{r:?}");
+        assert_eq!(r.flipped_triangles, 1, "{r:?}");
+        assert_eq!((r.border_loops, r.holes, r.non_manifold_edges), (1, 0, 0), "{r:?}");
+        assert_eq!(c.mesh.triangles.len(), grid(6).triangles.len());
+        assert_eq!(c.mesh.positions.len(), grid(6).positions.len());
+        let normals = c.mesh.face_normals();
+        assert!(normals.iter().all(|n| n.z > 0.99), "orientation not consistent");
+        assert_eq!(c.vertex_map[n0 as usize], c.vertex_map[8]);
+        assert_eq!(c.vertex_map[(m + 3) as usize], None);
+    }
+
+    #[test]
+    fn counts_holes_and_non_manifold_edges() {
+        let mut g = grid(6);
+        // Remove the two triangles of an interior cell: a hole.
+        let a = 2 * 7 + 2;
+        g.triangles.retain(|t| !(t[0] == a && (t[1] == a + 1 || t[1] == a + 8)));
+        let c = clean(&g, &CleanParams::default(), "grid").unwrap();
+        assert_eq!((c.report.border_loops, c.report.holes, c.report.non_manifold_edges), (2, 1, 0), "{:?}", c.report);
+        // A fin on an interior edge: one non-manifold edge.
+        let mut g = grid(6);
+        g.positions.push(DVec3::new(0.75, 0.75, 0.3));
+        let top = g.positions.len() as u32 - 1;
+        g.triangles.push([5 * 7 + 5, 5 * 7 + 6, top]);
+        let c = clean(&g, &CleanParams::default(), "grid").unwrap();
+        assert_eq!(c.report.non_manifold_edges, 1, "{:?}", c.report);
+    }
+
+    #[test]
+    fn all_degenerate_is_an_error() {
+        let m = Mesh::new(vec![DVec3::ZERO, DVec3::X, DVec3::new(2.0, 0.0, 0.0)], vec![[0, 1, 2], [0, 0, 1]]);
+        let e = clean(&m, &CleanParams::default(), "flat.obj").unwrap_err();
+        assert!(e.to_string().contains("flat.obj") && e.to_string().contains("degenerate"), "{e}");
+    }
+
+    #[test]
+    fn disabled_is_identity() {
+        let g = grid(3);
+        let c = clean(&g, &CleanParams { enabled: false, ..Default::default() }, "g").unwrap();
+        assert_eq!(c.mesh.triangles, g.triangles);
+        assert!(!c.report.enabled);
+    }
+}
