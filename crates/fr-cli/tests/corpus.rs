@@ -27,6 +27,21 @@ struct Case {
     expect: Vec<String>,
     #[serde(default)]
     args: BTreeMap<String, String>,
+    /// Made at test time: the trained rig with this merged into it.
+    #[serde(default)]
+    rig_patch: Option<serde_json::Value>,
+}
+
+/// `patch` merged into `base`: objects key by key, recursively; anything else replaced.
+fn merge(base: &mut serde_json::Value, patch: &serde_json::Value) {
+    match (base, patch) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(p)) => {
+            for (k, v) in p {
+                merge(b.entry(k.clone()).or_insert(serde_json::Value::Null), v);
+            }
+        }
+        (b, p) => *b = p.clone(),
+    }
 }
 
 /// Good arguments for `command`, output under `out`, as (flag, value) pairs in order.
@@ -98,7 +113,19 @@ fn every_bad_input_gives_exit_2_one_line_and_no_output() {
     for (k, case) in manifest.cases.iter().enumerate() {
         let out = root.join(format!("case_{k:03}"));
         std::fs::create_dir_all(&out).unwrap();
-        let file = bad.join(&case.file);
+        let file = match &case.rig_patch {
+            Some(patch) => {
+                let rig_path = rig.as_deref().expect("a trained rig");
+                let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(rig_path).unwrap()).unwrap();
+                merge(&mut v, patch);
+                let dir = root.join("derived");
+                std::fs::create_dir_all(&dir).unwrap();
+                let p = dir.join(Path::new(&case.file).file_name().unwrap());
+                std::fs::write(&p, serde_json::to_vec(&v).unwrap()).unwrap();
+                p
+            }
+            None => bad.join(&case.file),
+        };
         if !case.file.contains("does_not_exist") {
             assert!(file.exists(), "{} is listed in the manifest but missing", case.file);
         }

@@ -773,7 +773,7 @@ impl Animator {
     /// Builds the regions from the rig and prepares it.
     pub fn from_rig(rig: &Rig, rest: &Mesh, what: &str) -> Result<Animator> {
         let regions = RegionSet::new(rest, &rig.regions, what)?;
-        Animator::new(rig, rest, regions)
+        Animator::new(rig, rest, regions).map_err(|e| e.about("rig", what))
     }
 
     /// Full displacement fields, one per frame, from marker displacements

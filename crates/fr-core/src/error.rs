@@ -130,6 +130,24 @@ impl Error {
         }
     }
 
+    /// The error with its subject `placeholder` (a generic name such as `"rig"`, used where the
+    /// file is not known) replaced by `what` (the file); other errors unchanged.
+    pub fn about(mut self, placeholder: &str, what: &str) -> Error {
+        match &mut self {
+            Error::InvalidMesh { what: w, .. }
+            | Error::InvalidLandmarks { what: w, .. }
+            | Error::InvalidRegions { what: w, .. }
+            | Error::InvalidInput { what: w, .. }
+            | Error::LimitExceeded { what: w, .. }
+                if w == placeholder =>
+            {
+                *w = what.to_string();
+            }
+            _ => {}
+        }
+        self
+    }
+
     /// Shorthand for [`Error::Parse`].
     pub fn parse(path: impl Into<PathBuf>, location: Option<String>, message: impl Into<String>) -> Self {
         Error::Parse { path: path.into(), location, message: message.into() }
