@@ -173,6 +173,15 @@ put("config/unknown_field.json", json.dumps({"mode": "seed", "iterations": 5}), 
 put("config/wrong_type.json", json.dumps({"refine": {"control_points": "many"}}), R, "--config", ["invalid type"])
 put("config/negative_control_points.json", json.dumps({"refine": {"control_points": -5}}), R, "--config", ["invalid value"])
 
+put("config/huge_control_points.json", json.dumps({"refine": {"control_points": 100000000000}}), R, "--config", ["refine.control_points", "limit"], note="used to hang: a farthest-point sample of 10^11 points")
+put("config/huge_rotations.json", json.dumps({"align": {"rotations": 100000000000}}), R, "--config", ["align.rotations", "limit"], note="used to abort: allocation of 7.2 TB")
+put("config/landmark_passes_1e9.json", json.dumps({"landmark_passes": 1000000000}), R, "--config", ["landmark_passes", "limit of 100"], note="used to run for ever")
+put("config/trim_fraction_2.json", json.dumps({"alignment_icp": {"trim_fraction": 2}}), R, "--config", ["alignment_icp.trim_fraction", "fraction"])
+put("config/negative_gate.json", json.dumps({"face_gate": -1}), R, "--config", ["face_gate", "≥ 0"])
+put("config/clean_fraction_2.json", json.dumps({"clean": {"min_piece_area_fraction": 2}}), R, "--config", ["clean.min_piece_area_fraction", "fraction"], note="used to drop every piece of the scan")
+put("config/angle_10_rad.json", json.dumps({"refine": {"max_normal_angle": 10}}), R, "--config", ["refine.max_normal_angle", "π"])
+put("config/no_scales.json", json.dumps({"align": {"scales": []}}), R, "--config", ["no_scales.json", "one scale"])
+
 # ---------------------------------------------------------------- PNG (texture --fallback-texture, and a scan's map_Kd)
 def png(w, h, idat=None, crc_ok=True, color=6):
     sig = b"\x89PNG\r\n\x1a\n"

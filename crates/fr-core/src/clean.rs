@@ -36,7 +36,7 @@ pub struct CleanParams {
     /// Run the cleaning at all. Default true.
     pub enabled: bool,
     /// Vertices closer than this (relative to the bounding-box diagonal) are merged; 0 merges
-    /// only bit-identical positions. Default 1e-7.
+    /// only bit-identical positions. In [0, 1]. Default 1e-7.
     pub merge_distance: f64,
     /// Triangles of quality q (see the module doc; 1 = equilateral) below this are dropped as
     /// zero-area or sliver triangles. Default 1e-3 (a triangle about 2000 times longer than high).
@@ -131,6 +131,16 @@ pub fn clean(mesh: &Mesh, params: &CleanParams, what: &str) -> Result<Cleaned> {
         report.output_vertices = n;
         report.output_triangles = mesh.triangles.len();
         return Ok(Cleaned { mesh: mesh.clone(), vertex_map: (0..n as u32).map(Some).collect(), report });
+    }
+    let ok = |x: f64, hi: f64| x.is_finite() && (0.0..=hi).contains(&x);
+    if !(ok(params.merge_distance, 1.0) && ok(params.min_quality, 1.0) && ok(params.min_piece_area_fraction, 1.0)) {
+        return Err(Error::input(
+            "clean parameters",
+            format!(
+                "merge_distance {}, min_quality {} and min_piece_area_fraction {} must each be in [0, 1]",
+                params.merge_distance, params.min_quality, params.min_piece_area_fraction
+            ),
+        ));
     }
     mesh.validate(what)?;
     let diag = mesh.bounds().diagonal();

@@ -95,6 +95,56 @@ pub struct InputNames {
     /// Source landmark file.
     pub source_landmarks: String,
     /// Target mesh.
+/// Largest count or iteration number a parameter may have ([`RegisterParams::check`]).
+pub const MAX_COUNT_PARAM: u64 = 1_000_000;
+
+/// Most landmark passes ([`RegisterParams::check`]).
+pub const MAX_LANDMARK_PASSES: u64 = 100;
+
+impl RegisterParams {
+    /// Checks parameters that come from a file before any work is done, so a typo cannot make
+    /// a run allocate for a huge count or never end: every number ≥ 0, every `*fraction` ≤ 1
+    /// (`trim_fraction` < 1), every `*angle` ≤ π, every count and iteration number ≤
+    /// [`MAX_COUNT_PARAM`], `landmark_passes` ≤ [`MAX_LANDMARK_PASSES`]. `what` names the
+    /// parameters in errors (e.g. the config file).
+    pub fn check(&self, what: &str) -> Result<()> {
+        fn walk(v: &serde_json::Value, path: &str, what: &str) -> Result<()> {
+            let bad = |m: String| Err(Error::input(what, format!("parameter `{path}` {m}")));
+            let key = path.rsplit(['.', '[']).next().unwrap_or(path);
+            match v {
+                serde_json::Value::Object(m) => m.iter().try_for_each(|(k, x)| walk(x, &if path.is_empty() { k.clone() } else { format!("{path}.{k}") }, what)),
+                serde_json::Value::Array(a) => a.iter().enumerate().try_for_each(|(i, x)| walk(x, &format!("{path}[{i}]"), what)),
+                serde_json::Value::Number(n) => {
+                    if let Some(u) = n.as_u64() {
+                        let limit = if key == "landmark_passes" { MAX_LANDMARK_PASSES } else { MAX_COUNT_PARAM };
+                        if u > limit {
+                            return bad(format!("is {u}, above the limit of {limit}"));
+                        }
+                    }
+                    let x = n.as_f64().unwrap_or(f64::NAN);
+                    if !(x.is_finite() && x >= 0.0) {
+                        return bad(format!("is {n}: must be finite and ≥ 0"));
+                    }
+                    if key.ends_with("fraction") && (x > 1.0 || (key == "trim_fraction" && x >= 1.0)) {
+                        return bad(format!("is {n}: a fraction must be ≤ 1 (a trim fraction < 1)"));
+                    }
+                    if key.ends_with("angle") && x > std::f64::consts::PI {
+                        return bad(format!("is {n}: an angle in radians must be ≤ π"));
+                    }
+                    Ok(())
+                }
+                _ => Ok(()),
+            }
+        }
+        let v = serde_json::to_value(self).map_err(|e| Error::input(what, format!("cannot inspect the parameters: {e}")))?;
+        walk(&v, "", what)?;
+        if self.align.rotations == 0 || self.align.scales.is_empty() || self.align.keep == 0 {
+            return Err(Error::input(what, "the alignment needs at least one rotation, one scale and one kept hypothesis"));
+        }
+        Ok(())
+    }
+}
+
     pub target: String,
     /// Target landmark file, if any.
     pub target_landmarks: Option<String>,
@@ -295,6 +345,7 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
         let (s, d): (Vec<DVec3>, Vec<DVec3>) =
             input.source_landmarks.iter().filter_map(|l| given.get(l.name.as_str()).map(|t| (source.positions[l.vertex as usize], t.point()))).unzip();
         let init = align::from_landmarks(&s, &d, &what)?;
+    params.check("registration parameters")?;
         let src_normals = source.vertex_normals();
         let r = icp::icp(
             Cloud { points: &source.positions, normals: Some(&src_normals), border: Some(&source.border_vertices()) },

@@ -7,7 +7,7 @@
 //! | regions, markers, trajectories, OBJ frames | [`read_regions`], [`read_markers`], [`read_marker_csv`], [`read_obj_frames`] | [`write_regions`], [`write_markers`], [`write_marker_csv`] |
 //! | landmarks | [`read_source_landmarks`], [`read_target_landmarks`] | [`write_source_landmarks`], [`write_target_landmarks`] |
 //! | textures | [`load_texture`] | [`save_png`] |
-//! | reports | [`read_json`] | [`write_json`] |
+//! | reports, parameters | [`read_json`], [`read_register_params`] | [`write_json`] |
 //! | anything | | [`write_atomic`] |
 //!
 //! Principles:
@@ -174,6 +174,15 @@ pub fn read_json<T: DeserializeOwned>(path: impl AsRef<Path>) -> Result<T> {
     let path = path.as_ref();
     let bytes = read_limited(path, Limits::default().max_file_bytes)?;
     serde_json::from_slice(&bytes).map_err(|e| json_error(path, &e))
+}
+
+/// Reads registration parameters (a partial JSON object: missing fields keep their defaults)
+/// and checks them with [`crate::pipeline::RegisterParams::check`], naming the file in errors.
+pub fn read_register_params(path: impl AsRef<Path>) -> Result<crate::pipeline::RegisterParams> {
+    let path = path.as_ref();
+    let params: crate::pipeline::RegisterParams = read_json(path)?;
+    params.check(&display(path))?;
+    Ok(params)
 }
 
 /// Writes any serialisable value as pretty-printed JSON (with a final newline), atomically.
