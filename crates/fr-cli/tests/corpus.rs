@@ -264,3 +264,25 @@ fn sigint_stops_the_run_without_half_written_outputs() {
         assert!(err.contains(n.as_str()), "{n} is in the output folder but not listed as complete: {err}");
     }
 }
+
+#[test]
+fn verbose_adds_the_kind_file_location_and_causes() {
+    let d = scratch("verbose");
+    let (src, lm) = ict();
+    let bad = bad_dir().join("mesh/obj_face_out_of_range.obj");
+    let out = d.join("out");
+    let mut a = vec!["--verbose"];
+    a.extend(register_args(&src, &lm, &bad, &out));
+    let o = fr(&a);
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    eprintln!("{err}");
+    assert_eq!(o.status.code(), Some(2));
+    let lines: Vec<&str> = err.lines().collect();
+    assert!(lines[0].starts_with("fr: error: ") && lines[0].contains("obj_face_out_of_range.obj"), "{err}");
+    for want in ["  kind: parse", "  file: ", "  location: line 4", "  error: ", "  exit code: 2"] {
+        assert!(lines.iter().any(|l| l.starts_with(want)), "--verbose lacks {want:?}: {err}");
+    }
+    // Without --verbose: the first line alone.
+    let o = fr(&register_args(&src, &lm, &bad, &out));
+    assert_eq!(String::from_utf8_lossy(&o.stderr).trim_end(), lines[0]);
+}
