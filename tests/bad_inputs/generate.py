@@ -168,6 +168,14 @@ put("landmarks/tgt_collinear.json", json.dumps({"points": pts}), R, TL, ["collin
 same = [[0.1, 0.2, 0.3]] * 68
 put("landmarks/tgt_all_same_point.json", json.dumps({"points": same}), R, TL, ["tgt_all_same_point.json"])
 
+# Made at test time as sparse files of `sparse_len` zero bytes (nothing on disk), so the size
+# limits are tested without committing big files.
+def sparse(rel, n, command, flag, expect):
+    cases.append({"file": rel, "command": command, "flag": flag, "expect": expect, "sparse_len": n, "note": "sparse file made at test time"})
+sparse("landmarks/src_100_MB.json", 100 << 20, R, SL, ["bytes is 104857600", "limit of 67108864"])
+sparse("mesh/obj_3_GiB.obj", 3 << 30, R, "--tgt", ["bytes is 3221225472", "limit of 2147483648"])
+sparse("mesh/ply_3_GiB.ply", 3 << 30, R, "--tgt", ["bytes is 3221225472", "limit"])
+
 # ---------------------------------------------------------------- config (register --config)
 put("config/unknown_field.json", json.dumps({"mode": "seed", "iterations": 5}), R, "--config", ["unknown field"])
 put("config/wrong_type.json", json.dumps({"refine": {"control_points": "many"}}), R, "--config", ["invalid type"])

@@ -30,6 +30,9 @@ struct Case {
     /// Made at test time: the trained rig with this merged into it.
     #[serde(default)]
     rig_patch: Option<serde_json::Value>,
+    /// Made at test time: a sparse file of this many zero bytes.
+    #[serde(default)]
+    sparse_len: Option<u64>,
 }
 
 /// `patch` merged into `base`: objects key by key, recursively; anything else replaced.
@@ -124,7 +127,16 @@ fn every_bad_input_gives_exit_2_one_line_and_no_output() {
                 std::fs::write(&p, serde_json::to_vec(&v).unwrap()).unwrap();
                 p
             }
-            None => bad.join(&case.file),
+            None => match case.sparse_len {
+                Some(n) => {
+                    let dir = root.join("derived");
+                    std::fs::create_dir_all(&dir).unwrap();
+                    let p = dir.join(Path::new(&case.file).file_name().unwrap());
+                    std::fs::File::create(&p).unwrap().set_len(n).unwrap();
+                    p
+                }
+                None => bad.join(&case.file),
+            },
         };
         if !case.file.contains("does_not_exist") {
             assert!(file.exists(), "{} is listed in the manifest but missing", case.file);
@@ -193,6 +205,7 @@ fn every_bad_input_gives_exit_2_one_line_and_no_output() {
             failures.push(format!("{} ({} {}): {} — stderr: {err}", case.file, case.command, case.flag, problems.join("; ")));
         }
     }
+    let _ = std::fs::remove_dir_all(root.join("derived"));
     assert!(failures.is_empty(), "{} of {} bad inputs misbehave:\n{}", failures.len(), manifest.cases.len(), failures.join("\n"));
 }
 

@@ -29,9 +29,9 @@
 pub mod align;
 pub mod animation;
 pub mod bvh;
+pub mod clean;
 pub mod error;
 pub mod icp;
-pub mod clean;
 pub mod io;
 pub mod landmarks;
 pub mod mesh;

@@ -12,8 +12,8 @@ use serde::Serialize;
 
 use crate::align::{self, AlignParams, Alignment};
 use crate::bvh::Bvh;
-use crate::icp::{self, Cloud, IcpParams, IcpTarget};
 use crate::clean::{self, CleanParams, CleanReport};
+use crate::icp::{self, Cloud, IcpParams, IcpTarget};
 use crate::landmarks::{self, LandmarkMatch, LandmarkSearchParams, SourceLandmark, TargetLandmark};
 use crate::metrics::{self, ErrorStats};
 use crate::refine::{self, RefineParams, RefineStage, RefineTarget};
@@ -38,10 +38,10 @@ pub enum Mode {
 pub struct RegisterParams {
     /// Seed or refined. Default refined.
     pub mode: Mode,
-    /// Automatic alignment (used when no target landmarks are given).
     /// Cleaning of the target before anything else (duplicate vertices, degenerate triangles,
     /// noise pieces, orientation). Default: on, see [`CleanParams`].
     pub clean: CleanParams,
+    /// Automatic alignment (used when no target landmarks are given).
     pub align: AlignParams,
     /// Similarity ICP polishing a landmark-based alignment (lengths relative to the target
     /// diagonal). Default: 50 iterations, symmetric, pairs on either border dropped, 10 %
@@ -66,13 +66,13 @@ impl Default for RegisterParams {
     fn default() -> Self {
         RegisterParams {
             mode: Mode::Refined,
+            clean: CleanParams::default(),
             align: AlignParams::default(),
             alignment_icp: IcpParams {
                 max_iterations: 50,
                 trim_fraction: 0.1,
                 max_correspondence_distance: Some(0.1),
                 max_normal_angle: Some(60f64.to_radians()),
-            clean: CleanParams::default(),
                 estimate_scale: true,
                 symmetric: true,
                 reject_border: true,
@@ -87,14 +87,6 @@ impl Default for RegisterParams {
     }
 }
 
-/// Names of the inputs, for error messages and the report.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct InputNames {
-    /// Source mesh.
-    pub source: String,
-    /// Source landmark file.
-    pub source_landmarks: String,
-    /// Target mesh.
 /// Largest count or iteration number a parameter may have ([`RegisterParams::check`]).
 pub const MAX_COUNT_PARAM: u64 = 1_000_000;
 
@@ -145,6 +137,14 @@ impl RegisterParams {
     }
 }
 
+/// Names of the inputs, for error messages and the report.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct InputNames {
+    /// Source mesh.
+    pub source: String,
+    /// Source landmark file.
+    pub source_landmarks: String,
+    /// Target mesh.
     pub target: String,
     /// Target landmark file, if any.
     pub target_landmarks: Option<String>,
@@ -223,6 +223,9 @@ pub struct RegisterReport {
     pub target_vertices: usize,
     /// Target triangles.
     pub target_triangles: usize,
+    /// What cleaning the target did (the counts above are the input's; the registration used
+    /// the cleaned mesh).
+    pub cleaning: CleanReport,
     /// Target bounding-box diagonal D (target units): the unit of relative figures.
     pub target_diagonal: f64,
     /// Initial alignment.
@@ -231,9 +234,6 @@ pub struct RegisterReport {
     pub earlier_passes: Vec<PassReport>,
     /// The similarity the last pass's landmark search started from.
     pub final_target_from_source: crate::rigid::Similarity,
-    /// What cleaning the target did (the counts above are the input's; the registration used
-    /// the cleaned mesh).
-    pub cleaning: CleanReport,
     /// Landmark stage summary (last pass).
     pub landmark_summary: LandmarkSummary,
     /// Every landmark's match, residual and confidence.
@@ -323,6 +323,7 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
     let mut clock = Clock { timings: Vec::new(), t: Instant::now(), progress };
     let mut skipped = Vec::new();
     let source = input.source;
+    params.check("registration parameters")?;
     clock.start("clean");
     let cleaned = clean::clean(input.target, &params.clean, &names.target)?;
     clock.stop("clean");
@@ -345,7 +346,6 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
         let (s, d): (Vec<DVec3>, Vec<DVec3>) =
             input.source_landmarks.iter().filter_map(|l| given.get(l.name.as_str()).map(|t| (source.positions[l.vertex as usize], t.point()))).unzip();
         let init = align::from_landmarks(&s, &d, &what)?;
-    params.check("registration parameters")?;
         let src_normals = source.vertex_normals();
         let r = icp::icp(
             Cloud { points: &source.positions, normals: Some(&src_normals), border: Some(&source.border_vertices()) },

@@ -17,7 +17,7 @@ use glam::DVec3;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use super::{Limits, display, json_error, read_limited};
+use super::{Limits, display, read_json_value, read_limited};
 use crate::mesh::{Mesh, TextureRef};
 use crate::{Error, Result};
 
@@ -65,17 +65,12 @@ pub struct MarkerTrajectories {
     pub positions: Vec<Vec<DVec3>>,
 }
 
-fn read_value(path: &Path) -> Result<Value> {
-    let bytes = read_limited(path, Limits::default().max_file_bytes)?;
-    serde_json::from_slice(&bytes).map_err(|e| json_error(path, &e))
-}
-
 /// Reads a region file. Syntax, types, an empty list, empty or duplicate names and loops shorter
 /// than 3 are checked here; everything about the mesh (edges, enclosure, overlaps) by
 /// `animation::RegionSet::new`.
 pub fn read_regions(path: impl AsRef<Path>) -> Result<RegionFile> {
     let path = path.as_ref();
-    let v = read_value(path)?;
+    let v = read_json_value(path)?;
     let list = v.get("regions").and_then(Value::as_array).ok_or_else(|| Error::parse(path, None, "expected an object with a `regions` array"))?;
     let mut regions = Vec::with_capacity(list.len());
     for (i, r) in list.iter().enumerate() {
@@ -119,7 +114,7 @@ pub fn write_regions(path: impl AsRef<Path>, file: &RegionFile) -> Result<()> {
 /// [`check_markers`].
 pub fn read_markers(path: impl AsRef<Path>) -> Result<Vec<Marker>> {
     let path = path.as_ref();
-    let v = read_value(path)?;
+    let v = read_json_value(path)?;
     let list = v
         .get("markers")
         .or_else(|| v.get("landmarks"))

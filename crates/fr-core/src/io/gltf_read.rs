@@ -289,17 +289,6 @@ impl<'b> Doc<'b> {
                         return Err(self.err(format!("{what}: {count} elements need {need} bytes, but its buffer view has {}", data.len())));
                     }
                 }
-            }
-        }
-        if let Some(sparse) = &acc.sparse {
-            let sc = sparse.count.0;
-            if sc > count as u64 {
-                return Err(self.err(format!("{what}: sparse count {sc} exceeds the accessor count {count}")));
-            }
-            let sc = sc as usize;
-            let icomp = match sparse.indices.component_type {
-                Checked::Valid(json::accessor::IndexComponentType(c @ (ComponentType::U8 | ComponentType::U16 | ComponentType::U32))) => c,
-                _ => return Err(self.err(format!("{what}: invalid sparse index componentType"))),
                 Some((data, stride, off as usize))
             }
             None => None,
@@ -312,6 +301,17 @@ impl<'b> Doc<'b> {
                 let base = off + i * stride;
                 let src = data.get(base..base + elem).unwrap_or(&[]);
                 decode(comp, acc.normalized, src, dst);
+            }
+        }
+        if let Some(sparse) = &acc.sparse {
+            let sc = sparse.count.0;
+            if sc > count as u64 {
+                return Err(self.err(format!("{what}: sparse count {sc} exceeds the accessor count {count}")));
+            }
+            let sc = sc as usize;
+            let icomp = match sparse.indices.component_type {
+                Checked::Valid(json::accessor::IndexComponentType(c @ (ComponentType::U8 | ComponentType::U16 | ComponentType::U32))) => c,
+                _ => return Err(self.err(format!("{what}: invalid sparse index componentType"))),
             };
             let (idata, _) = self.view(sparse.indices.buffer_view.value(), &what)?;
             let (vdata, _) = self.view(sparse.values.buffer_view.value(), &what)?;
@@ -460,6 +460,8 @@ impl<'b> Doc<'b> {
         }
         let mut targets = Vec::new();
         if want_targets {
+            let n_t = p.targets.as_ref().map_or(0, Vec::len) as u64;
+            check_limit(self.path, &format!("{what} morph target values (targets × vertices)"), n_t.saturating_mul(n as u64), self.limits.max_morph_values)?;
             for (ti, t) in p.targets.iter().flatten().enumerate() {
                 let d = match t.positions {
                     Some(a) => self
@@ -471,8 +473,6 @@ impl<'b> Doc<'b> {
                 };
                 targets.push(d);
             }
-            let n_t = p.targets.as_ref().map_or(0, Vec::len) as u64;
-            check_limit(self.path, &format!("{what} morph target values (targets × vertices)"), n_t.saturating_mul(n as u64), self.limits.max_morph_values)?;
         }
         let texture = self.texture(p)?;
         Ok(Some(Prim { positions, uv, triangles, targets, texture }))
@@ -603,6 +603,12 @@ impl<'b> Doc<'b> {
                 }
             }
             if let Some(t) = n_targets {
+                check_limit(
+                    self.path,
+                    "morph target values (targets × vertices)",
+                    (t as u64).saturating_mul((base + n_welded) as u64),
+                    self.limits.max_morph_values,
+                )?;
                 for (ti, d) in deltas.iter_mut().enumerate().take(t) {
                     let mut part: Vec<Option<DVec3>> = vec![None; n_welded];
                     let mut k = 0usize;
@@ -614,12 +620,6 @@ impl<'b> Doc<'b> {
                                 let delta = p.targets.get(ti).and_then(|tv| tv.get(v)).copied().unwrap_or(DVec3::ZERO);
                                 *slot = Some(if identity { delta } else { lin * delta });
                             }
-                check_limit(
-                    self.path,
-                    "morph target values (targets × vertices)",
-                    (t as u64).saturating_mul((base + n_welded) as u64),
-                    self.limits.max_morph_values,
-                )?;
                             k += 1;
                         }
                     }

@@ -20,14 +20,9 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use super::{Limits, display, json_error, read_limited, write_json};
+use super::{display, read_json_value, write_json};
 use crate::landmarks::{SourceLandmark, TargetLandmark};
 use crate::{Error, Result};
-
-fn read_value(path: &Path) -> Result<Value> {
-    let bytes = read_limited(path, Limits::default().max_file_bytes)?;
-    serde_json::from_slice(&bytes).map_err(|e| json_error(path, &e))
-}
 
 /// `ibug_NN` names from an optional `ibug68_index` array, for `n` entries.
 fn ibug_names(path: &Path, v: &Value, n: usize) -> Result<Vec<String>> {
@@ -81,7 +76,7 @@ fn check_names<'a>(path: &Path, names: impl Iterator<Item = &'a str>) -> Result<
 /// `vertex_indices` list (names `ibug_NN`).
 pub fn read_source_landmarks(path: impl AsRef<Path>) -> Result<Vec<SourceLandmark>> {
     let path = path.as_ref();
-    let v = read_value(path)?;
+    let v = read_json_value(path)?;
     let out: Vec<SourceLandmark> = if let Some(list) = v.get("landmarks") {
         entries(path, list)?
     } else if let Some(vi) = v.get("vertex_indices") {
@@ -109,7 +104,7 @@ pub fn read_source_landmarks(path: impl AsRef<Path>) -> Result<Vec<SourceLandmar
 /// iBUG `points` list (names `ibug_NN`).
 pub fn read_target_landmarks(path: impl AsRef<Path>) -> Result<Vec<TargetLandmark>> {
     let path = path.as_ref();
-    let v = read_value(path)?;
+    let v = read_json_value(path)?;
     let out: Vec<TargetLandmark> = if let Some(list) = v.get("landmarks") {
         entries(path, list)?
     } else if let Some(pts) = v.get("points") {

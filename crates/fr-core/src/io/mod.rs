@@ -73,6 +73,9 @@ pub struct Limits {
     pub max_image_pixels: u64,
     /// Largest width or height of a decoded image, in pixels. Default 32768.
     pub max_image_dimension: u32,
+    /// Largest landmark, region or marker JSON file, in bytes: these are parsed into a generic
+    /// JSON tree first, which takes several times the file's size. Default 64 MiB.
+    pub max_json_bytes: u64,
     /// Most morph-target values in a glTF file: targets × vertices (each value a 3-vector).
     /// Default 50 million (e.g. 500 targets on a 100 000-vertex mesh).
     pub max_morph_values: u64,
@@ -86,6 +89,7 @@ impl Default for Limits {
             max_triangles: 100_000_000,
             max_image_pixels: 16384 * 16384,
             max_image_dimension: 32768,
+            max_json_bytes: 64 << 20,
             max_morph_values: 50_000_000,
         }
     }
@@ -242,6 +246,13 @@ pub(crate) fn read_limited(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
     f.take(max_bytes.saturating_add(1)).read_to_end(&mut bytes).map_err(|e| Error::io(path, e))?;
     check_limit(path, "bytes", bytes.len() as u64, max_bytes)?;
     Ok(bytes)
+}
+
+/// Reads a JSON file into a generic tree (landmarks, regions, markers), refusing files above
+/// [`Limits::default`]'s `max_json_bytes`.
+pub(crate) fn read_json_value(path: &Path) -> Result<serde_json::Value> {
+    let bytes = read_limited(path, Limits::default().max_json_bytes)?;
+    serde_json::from_slice(&bytes).map_err(|e| json_error(path, &e))
 }
 
 /// `Err(LimitExceeded)` when `found > limit`.
