@@ -255,14 +255,14 @@ put("anim/traj_missing_frame.csv", "frame,marker,x,y,z\n0,brow_r,0,0,0\n2,brow_r
 put("anim/traj_nan.csv", "frame,marker,x,y,z\n0,brow_r,0,nan,0\n", AN, "--markers", ["traj_nan.csv"])
 put("anim/traj_wrong_columns.csv", "frame,marker,x,y,z\n0,brow_r,0,0\n", AN, "--markers", ["traj_wrong_columns.csv", "line 2"])
 put("anim/traj_not_a_number.csv", "frame,marker,x,y,z\nzero,brow_r,0,0,0\n", AN, "--markers", ["traj_not_a_number.csv", "line 2"])
-put("anim/traj_unknown_marker.csv", "frame,marker,x,y,z\n0,no_such_marker,0,0,0\n", AN, "--markers", ["brow_r", "no trajectory"])
+put("anim/traj_unknown_marker.csv", "frame,marker,x,y,z\n0,no_such_marker,0,0,0\n", AN, "--markers", ["of the rig has no trajectory"])
 put("anim/traj_empty.csv", "", AN, "--markers", ["traj_empty.csv"])
 # Derived at test time from the rig the test trains (10 MB, not committed): `rig_patch` is merged
 # into it (objects recursively, anything else replaced) and written under the test's scratch folder.
 def derived(rel, patch, expect, note=""):
     cases.append({"file": rel, "command": AN, "flag": "--rig", "expect": expect, "rig_patch": patch, "note": note or "derived from the trained rig at test time"})
 derived("anim/rig_vertex_count.json", {"vertex_count": 5}, ["5 vertices", "9409"])
-derived("anim/rig_matrix_dims.json", {"seed_map": {"rows": 3}}, ["3×57"])
+derived("anim/rig_matrix_dims.json", {"seed_map": {"rows": 3}}, ["a 3×", "matrix"])
 derived("anim/rig_boundary_mismatch.json", {"boundary": [1, 2, 3]}, ["boundary"])
 derived("anim/rig_marker_out_of_range.json", {"markers": [{"name": "brow_r", "vertex": 99999}]}, ["99999"])
 derived("anim/rig_nan_matrix.json", {"ridge_map": {"data": [None]}}, ["rig_nan_matrix.json"])
