@@ -190,6 +190,50 @@ fn bin_of(c: f64, lo: f64, scale: f64) -> usize {
     (((c - lo) * scale) as usize).min(BINS - 1)
 }
 
+/// Nodes with more triangles than this are binned in parallel.
+const PAR_BINNING: usize = 1 << 16;
+
+/// SAH bins of a set of triangles, per axis: counts and bounds.
+struct Bins {
+    cnt: [[usize; BINS]; 3],
+    lo: [[DVec3; BINS]; 3],
+    hi: [[DVec3; BINS]; 3],
+}
+
+impl Bins {
+    fn empty() -> Bins {
+        Bins { cnt: [[0; BINS]; 3], lo: [[DVec3::INFINITY; BINS]; 3], hi: [[DVec3::NEG_INFINITY; BINS]; 3] }
+    }
+
+    /// Bins of `idx` on every axis with a non-zero scale.
+    fn of(prims: &[Prim], idx: &[u32], clo: DVec3, scales: &[f64; 3]) -> Bins {
+        let mut b = Bins::empty();
+        for &k in idx {
+            let p = &prims[k as usize];
+            for axis in 0..3 {
+                if scales[axis] > 0.0 {
+                    let i = bin_of(p.c[axis], clo[axis], scales[axis]);
+                    b.cnt[axis][i] += 1;
+                    b.lo[axis][i] = b.lo[axis][i].min(p.lo);
+                    b.hi[axis][i] = b.hi[axis][i].max(p.hi);
+                }
+            }
+        }
+        b
+    }
+
+    fn merge(mut a: Bins, b: Bins) -> Bins {
+        for axis in 0..3 {
+            for i in 0..BINS {
+                a.cnt[axis][i] += b.cnt[axis][i];
+                a.lo[axis][i] = a.lo[axis][i].min(b.lo[axis][i]);
+                a.hi[axis][i] = a.hi[axis][i].max(b.hi[axis][i]);
+            }
+        }
+        a
+    }
+}
+
 /// Chooses where to split `idx` (already reordered so that the split is at the returned
 /// position), or `None` for a leaf.
 fn split(prims: &[Prim], idx: &mut [u32], lo: DVec3, hi: DVec3, clo: DVec3, chi: DVec3, depth: usize) -> Option<usize> {
@@ -215,23 +259,21 @@ fn split(prims: &[Prim], idx: &mut [u32], lo: DVec3, hi: DVec3, clo: DVec3, chi:
         return Some(mid);
     }
 
-    // Binned SAH over the three axes.
+    // Binned SAH over the three axes: one pass over the triangles bins all three (in parallel
+    // for large nodes; counts and box unions are exact, so the bins do not depend on it).
     let mut best: Option<(f64, usize, usize, f64)> = None; // (cost, axis, split bin, scale)
+    let scales: [f64; 3] = std::array::from_fn(|a| if ext[a] > 0.0 { BINS as f64 / ext[a] } else { 0.0 });
+    let bins = if n > PAR_BINNING {
+        idx.par_chunks(PAR_BINNING / 4).map(|c| Bins::of(prims, c, clo, &scales)).reduce(Bins::empty, Bins::merge)
+    } else {
+        Bins::of(prims, idx, clo, &scales)
+    };
     for axis in 0..3 {
         if !(ext[axis] > 0.0) {
             continue;
         }
-        let scale = BINS as f64 / ext[axis];
-        let mut cnt = [0usize; BINS];
-        let mut blo = [DVec3::INFINITY; BINS];
-        let mut bhi = [DVec3::NEG_INFINITY; BINS];
-        for &k in idx.iter() {
-            let p = &prims[k as usize];
-            let b = bin_of(p.c[axis], clo[axis], scale);
-            cnt[b] += 1;
-            blo[b] = blo[b].min(p.lo);
-            bhi[b] = bhi[b].max(p.hi);
-        }
+        let scale = scales[axis];
+        let (cnt, blo, bhi) = (&bins.cnt[axis], &bins.lo[axis], &bins.hi[axis]);
         // right[s]: bins s.. ; split s puts bins 0..s left.
         let mut r_area = [0.0f64; BINS];
         let mut r_cnt = [0usize; BINS];
@@ -571,33 +613,51 @@ fn spread3(x: u64) -> u64 {
     (x | x << 2) & 0x1249_2492_4924_9249
 }
 
+/// Morton (Z-order) key of `p` in a 2²¹-cell grid over `bounds` (NaN maps to cell 0).
+#[inline]
+fn morton_key(p: DVec3, bounds: &Aabb, scale: DVec3) -> u64 {
+    let cells = ((1u64 << 21) - 1) as f64;
+    let c = ((p - bounds.min) * scale).clamp(DVec3::ZERO, DVec3::splat(cells));
+    spread3(c.x as u64) | spread3(c.y as u64) << 1 | spread3(c.z as u64) << 2
+}
+
+/// Indices `0..n` sorted by the Morton key of `points(i)` within `bounds` (ties by index), so
+/// that consecutive entries are spatially close: a query order that shares cached tree nodes.
+pub fn morton_order(n: usize, points: impl Fn(usize) -> DVec3 + Sync, bounds: Aabb) -> Vec<u32> {
+    assert!(n <= u32::MAX as usize, "morton_order: too many points");
+    let size = bounds.size();
+    let cells = ((1u64 << 21) - 1) as f64;
+    let scale = DVec3::select(size.cmpgt(DVec3::ZERO), DVec3::splat(cells) / size, DVec3::ZERO);
+    let mut keys: Vec<(u64, u32)> = (0..n).into_par_iter().with_min_len(1024).map(|i| (morton_key(points(i), &bounds, scale), i as u32)).collect();
+    keys.par_sort_unstable();
+    keys.into_iter().map(|k| k.1).collect()
+}
+
+/// Runs `f(i)` for every `i` of `order` (a permutation of `0..n`) in parallel, in that order,
+/// and returns the results by index `i`.
+pub(crate) fn run_in_order<T: Send + Sync + Copy>(order: &[u32], f: impl Fn(usize) -> Option<T> + Sync) -> Vec<Option<T>> {
+    let sorted: Vec<Option<T>> = order.par_iter().with_min_len(64).map(|&i| f(i as usize)).collect();
+    let mut out = vec![None; order.len()];
+    for (&i, r) in order.iter().zip(sorted) {
+        out[i as usize] = r;
+    }
+    out
+}
+
 /// Runs `f(i)` for `i in 0..n` in parallel and returns the results in index order. With
 /// `points` (one per query, `n` of them) and a large batch, the queries run in Morton order of
 /// their points within `bounds`, so that consecutive queries on a thread touch the same nodes
 /// and triangles (2–3× faster for incoherent input); each result is unchanged by the order.
-fn run_batch<T: Send + Sync + Copy>(n: usize, points: impl Fn(usize) -> DVec3 + Sync, bounds: Aabb, f: impl Fn(usize) -> Option<T> + Sync) -> Vec<Option<T>> {
+pub(crate) fn run_batch<T: Send + Sync + Copy>(
+    n: usize,
+    points: impl Fn(usize) -> DVec3 + Sync,
+    bounds: Aabb,
+    f: impl Fn(usize) -> Option<T> + Sync,
+) -> Vec<Option<T>> {
     if n < BATCH_SORT_MIN || n > u32::MAX as usize {
         return (0..n).into_par_iter().with_min_len(64).map(&f).collect();
     }
-    let size = bounds.size();
-    let cells = ((1u64 << 21) - 1) as f64;
-    let scale = DVec3::select(size.cmpgt(DVec3::ZERO), DVec3::splat(cells) / size, DVec3::ZERO);
-    let mut keys: Vec<(u64, u32)> = (0..n)
-        .into_par_iter()
-        .with_min_len(1024)
-        .map(|i| {
-            // NaN maps to cell 0 (`as` saturates); such queries answer None anyway.
-            let c = ((points(i) - bounds.min) * scale).clamp(DVec3::ZERO, DVec3::splat(cells));
-            (spread3(c.x as u64) | spread3(c.y as u64) << 1 | spread3(c.z as u64) << 2, i as u32)
-        })
-        .collect();
-    keys.par_sort_unstable();
-    let sorted: Vec<Option<T>> = keys.par_iter().with_min_len(64).map(|&(_, i)| f(i as usize)).collect();
-    let mut out = vec![None; n];
-    for (&(_, i), r) in keys.iter().zip(sorted) {
-        out[i as usize] = r;
-    }
-    out
+    run_in_order(&morton_order(n, points, bounds), f)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -755,6 +815,116 @@ impl Bvh {
     /// called only for hits that would improve the current best, in no specified order.
     pub fn line_hit_filtered(&self, origin: DVec3, dir: DVec3, max_t: f64, accept: impl Fn(u32, f64) -> bool) -> Option<RayHit> {
         self.cast::<true, _>(origin, dir, -max_t, max_t, &accept)
+    }
+
+    /// [`Bvh::ray_hit`] for every `(origins[i], dirs[i])` with the same `[t_min, t_max]`, in
+    /// parallel, order preserved (large batches run in Morton order of the origins internally;
+    /// results are identical). Panics if the slices differ in length.
+    pub fn ray_hits(&self, origins: &[DVec3], dirs: &[DVec3], t_min: f64, t_max: f64) -> Vec<Option<RayHit>> {
+        assert_eq!(origins.len(), dirs.len(), "ray_hits: origins and dirs differ in length");
+        run_batch(origins.len(), |i| origins[i], self.bounds, |i| self.ray_hit(origins[i], dirs[i], t_min, t_max))
+    }
+
+    /// Both first hits from `origin`: `(ray_hit(origin, dir, 0, t_max), ray_hit(origin, −dir, 0,
+    /// t_max))`, bit-identical to the two calls, in one traversal that shares the nodes both
+    /// rays pass through (the sheared-frame test of `−dir` is the exact negation of `dir`'s, so
+    /// each triangle is tested once for both sides). The second hit's `t` is in units of `−dir`
+    /// (non-negative).
+    pub fn ray_hit_both_ways(&self, origin: DVec3, dir: DVec3, t_max: f64) -> (Option<RayHit>, Option<RayHit>) {
+        if self.tris.is_empty() || !origin.is_finite() || !dir.is_finite() || dir == DVec3::ZERO || !(0.0 <= t_max) {
+            return (None, None);
+        }
+        let pre = RayPre::new(origin, dir);
+        // Per side: best key (t along that side's direction), triangle id, leaf slot, t, U, V, W, 1/det.
+        let (mut kp, mut kn) = (t_max, t_max);
+        let (mut tp, mut tn) = (u32::MAX, u32::MAX);
+        let mut bp: Option<(usize, f64, f64, f64, f64, f64)> = None;
+        let mut bn: Option<(usize, f64, f64, f64, f64, f64)> = None;
+        let mut stack = [(0u32, 0.0f64, 0.0f64); STACK];
+        let mut sp = 0usize;
+        let (a, b) = pre.slab(self.node(0), -kn, kp);
+        if !(a <= b) {
+            return (None, None);
+        }
+        let mut node = 0u32;
+        loop {
+            let nd = self.node(node);
+            if nd.count > 0 {
+                let start = nd.index as usize;
+                for i in start..start + nd.count as usize {
+                    if let Some((t, u, v, w, inv_det)) = pre.triangle(&self.tris[i]) {
+                        let id = self.ids[i];
+                        if t >= 0.0 && (t < kp || (t == kp && id < tp)) {
+                            kp = t;
+                            tp = id;
+                            bp = Some((i, t, u, v, w, inv_det));
+                        }
+                        if t <= 0.0 && (-t < kn || (-t == kn && id < tn)) {
+                            kn = -t;
+                            tn = id;
+                            bn = Some((i, t, u, v, w, inv_det));
+                        }
+                    }
+                }
+            } else {
+                let c0 = nd.index * 2;
+                let (a0, b0) = pre.slab(self.node(c0), -kn, kp);
+                let (a1, b1) = pre.slab(self.node(c0 + 1), -kn, kp);
+                let v0 = a0 <= b0;
+                let v1 = a1 <= b1;
+                if v0 || v1 {
+                    if v0 && v1 {
+                        // Nearer to the origin first (|t| of the interval's closest end).
+                        let key = |a: f64, b: f64| {
+                            if a > 0.0 {
+                                a
+                            } else if b < 0.0 {
+                                -b
+                            } else {
+                                0.0
+                            }
+                        };
+                        let (near, far, fa, fb) = if key(a1, b1) < key(a0, b0) { (c0 + 1, c0, a0, b0) } else { (c0, c0 + 1, a1, b1) };
+                        stack[sp] = (far, fa, fb);
+                        sp += 1;
+                        node = near;
+                    } else {
+                        node = if v0 { c0 } else { c0 + 1 };
+                    }
+                    continue;
+                }
+            }
+            loop {
+                if sp == 0 {
+                    let hit = |b: Option<(usize, f64, f64, f64, f64, f64)>, sign: f64| {
+                        b.map(|(i, t, u, v, w, inv_det)| {
+                            let [a, b, c] = self.tris[i];
+                            let bary = DVec3::new(u * inv_det, v * inv_det, w * inv_det);
+                            RayHit { t: sign * t, point: a * bary.x + b * bary.y + c * bary.z, triangle: self.ids[i], barycentric: bary }
+                        })
+                    };
+                    return (hit(bp, 1.0), hit(bn, -1.0));
+                }
+                sp -= 1;
+                let (n, a, b) = stack[sp];
+                // Still overlapping the shrinking interval [−kn, kp]? (Conservative: a, b were
+                // computed against a wider one.)
+                if a <= kp && b >= -kn {
+                    node = n;
+                    break;
+                }
+            }
+        }
+    }
+
+    /// [`Bvh::ray_hit_both_ways`] for every `(origins[i], dirs[i])`, in parallel, order preserved
+    /// (Morton order internally for large batches). Panics if the slices differ in length.
+    pub fn ray_hits_both_ways(&self, origins: &[DVec3], dirs: &[DVec3], t_max: f64) -> Vec<(Option<RayHit>, Option<RayHit>)> {
+        assert_eq!(origins.len(), dirs.len(), "ray_hits_both_ways: origins and dirs differ in length");
+        run_batch(origins.len(), |i| origins[i], self.bounds, |i| Some(self.ray_hit_both_ways(origins[i], dirs[i], t_max)))
+            .into_iter()
+            .map(|r| r.unwrap_or((None, None)))
+            .collect()
     }
 
     /// [`Bvh::line_hit`] for every `(origins[i], dirs[i])`, in parallel, order preserved (large
@@ -1337,6 +1507,11 @@ mod tests {
                     hits += 1;
                 }
                 let max_t = if rng.random_bool(0.5) { f64::INFINITY } else { rng.random_range(0.0..0.5) / d.length() };
+                // Both ways in one traversal: bit-identical to the two rays.
+                let (fw, bw) = bvh.ray_hit_both_ways(o, d, max_t);
+                assert_eq!(fw, bvh.ray_hit(o, d, 0.0, max_t), "forward, case {case}: {o} {d} {max_t}");
+                assert_eq!(bw, bvh.ray_hit(o, -d, 0.0, max_t), "backward, case {case}: {o} {d} {max_t}");
+                assert_eq!(bw, brute_cast(&pos, &tri, o, -d, 0.0, max_t, false));
                 let got = bvh.line_hit(o, d, max_t);
                 let want = brute_cast(&pos, &tri, o, d, -max_t, max_t, true);
                 assert_eq!(got.is_some(), want.is_some(), "line case {case}: {o} {d} {max_t}");
@@ -1383,6 +1558,12 @@ mod tests {
         for i in 0..ps.len() {
             assert_eq!(one.2[i], bvh.closest_point(ps[i], f64::INFINITY));
             assert_eq!(one.3[i], bvh.line_hit(ps[i], ds[i], f64::INFINITY));
+        }
+        let rays = bvh.ray_hits(&ps, &ds, 0.0, f64::INFINITY);
+        let both = bvh.ray_hits_both_ways(&ps, &ds, f64::INFINITY);
+        for i in 0..ps.len() {
+            assert_eq!(rays[i], bvh.ray_hit(ps[i], ds[i], 0.0, f64::INFINITY));
+            assert_eq!(both[i], (rays[i], bvh.ray_hit(ps[i], -ds[i], 0.0, f64::INFINITY)));
         }
         let filt = bvh.line_hits_filtered(&ps, &ds, f64::INFINITY, |q, f, _| (q as u32 ^ f) & 1 == 0);
         for i in 0..ps.len() {

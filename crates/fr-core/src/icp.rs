@@ -21,9 +21,10 @@ use glam::DVec3;
 use rayon::prelude::*;
 use serde::Serialize;
 
+use crate::Aabb;
 use crate::Result;
 use crate::rigid::{self, Similarity};
-use crate::spatial::PointTree;
+use crate::spatial::{PointTree, morton_order};
 
 /// ICP parameters. Lengths are relative to the target's bounding-box diagonal D.
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
@@ -138,18 +139,21 @@ impl<'a> IcpTarget<'a> {
 type Pair = (DVec3, DVec3, f64, u64);
 
 /// Accepted pairs under transform `t`, sorted by distance (ties by a stable key), trimmed.
-fn correspondences(source: Cloud, target: IcpTarget, t: &Similarity, params: &IcpParams, max_d2: f64) -> Vec<Pair> {
+/// `order`: the source indices in the order the searches run (speed only; see
+/// [`PointTree::nearest_in_order`]).
+fn correspondences(source: Cloud, target: IcpTarget, t: &Similarity, params: &IcpParams, max_d2: f64, order: &[u32]) -> Vec<Pair> {
     let cos_min = params.max_normal_angle.map(f64::cos);
     let normals_ok = |sn: Option<DVec3>, tn: Option<DVec3>| match (cos_min, sn, tn) {
         (Some(c), Some(a), Some(b)) => a.dot(b) >= c,
         _ => true,
     };
     let xs: Vec<DVec3> = source.points.par_iter().with_min_len(1024).map(|&p| t.apply(p)).collect();
+    let nearest = target.tree.nearest_in_order(&xs, order);
     let mut pairs: Vec<Pair> = (0..xs.len())
         .into_par_iter()
-        .with_min_len(256)
+        .with_min_len(1024)
         .filter_map(|i| {
-            let (j, d2) = target.tree.nearest(xs[i])?;
+            let (j, d2) = nearest[i]?;
             let j = j as usize;
             let ok = d2 <= max_d2
                 && normals_ok(source.normals.map(|n| t.rotate(n[i])), target.normals.map(|n| n[j]))
@@ -204,8 +208,11 @@ pub fn icp(source: Cloud, target: IcpTarget, init: Similarity, params: &IcpParam
     let mut iterations = 0;
     let mut xs = Vec::new();
     let mut qs = Vec::new();
+    // Searches run in Morton order of the source (kept for all iterations: the motion is small),
+    // so consecutive searches share cached tree nodes; results are by index, unchanged.
+    let order = morton_order(source.points.len(), |i| source.points[i], Aabb::from_points(source.points));
     while iterations < params.max_iterations {
-        let pairs = correspondences(source, target, &t, params, max_d2);
+        let pairs = correspondences(source, target, &t, params, max_d2, &order);
         if pairs.len() < 3 {
             stop = StopReason::TooFewCorrespondences;
             break;
@@ -236,7 +243,7 @@ pub fn icp(source: Cloud, target: IcpTarget, init: Similarity, params: &IcpParam
         }
         prev_mse = mse;
     }
-    let pairs = correspondences(source, target, &t, params, max_d2);
+    let pairs = correspondences(source, target, &t, params, max_d2, &order);
     let n = source.points.len().max(1) as f64;
     let forward = pairs.iter().filter(|p| p.3 < (1u64 << 40)).count();
     let rmse_abs = if pairs.is_empty() { f64::INFINITY } else { (pairs.iter().map(|p| p.2).sum::<f64>() / pairs.len() as f64).sqrt() };

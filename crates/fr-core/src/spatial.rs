@@ -6,6 +6,8 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
 use crate::Aabb;
+pub use crate::bvh::morton_order;
+use crate::bvh::run_in_order;
 
 /// An immutable k-d tree over a point set.
 pub struct PointTree {
@@ -41,9 +43,22 @@ impl PointTree {
         Some((r.item, r.distance))
     }
 
-    /// Nearest point of every query, in parallel, order preserved.
+    /// Nearest point of every query, in parallel, order preserved. Large batches run in Morton
+    /// order of the queries internally (cache-friendly; the results are the same).
     pub fn nearest_batch(&self, ps: &[DVec3]) -> Vec<Option<(u32, f64)>> {
-        ps.par_iter().with_min_len(256).map(|&p| self.nearest(p)).collect()
+        if ps.len() < 2048 {
+            return ps.par_iter().with_min_len(256).map(|&p| self.nearest(p)).collect();
+        }
+        self.nearest_in_order(ps, &morton_order(ps.len(), |i| ps[i], Aabb::from_points(ps)))
+    }
+
+    /// Nearest point of every query, computed in the order `order` (a permutation of the query
+    /// indices, e.g. a [`morton_order`] kept across ICP iterations), returned by query index.
+    /// The order changes the speed only, never a result. Panics if `order` is not a
+    /// permutation of `0..ps.len()` (length or range).
+    pub fn nearest_in_order(&self, ps: &[DVec3], order: &[u32]) -> Vec<Option<(u32, f64)>> {
+        assert_eq!(ps.len(), order.len(), "nearest_in_order: order is not a permutation of the queries");
+        run_in_order(order, |i| self.nearest(ps[i]))
     }
 
     /// Indices of all points within `radius_abs` of `p` (unsorted).
@@ -117,5 +132,11 @@ mod tests {
             assert_eq!(w, bf);
         }
         assert!(PointTree::new(&[]).nearest(DVec3::ZERO).is_none());
+        // Batches (Morton order inside for large ones) equal single queries, in input order.
+        let qs: Vec<DVec3> = (0..5000).map(|_| DVec3::new(rng.random(), rng.random(), rng.random())).collect();
+        let batch = tree.nearest_batch(&qs);
+        assert!(qs.iter().zip(&batch).all(|(q, b)| tree.nearest(*q) == *b));
+        let rev: Vec<u32> = (0..qs.len() as u32).rev().collect();
+        assert_eq!(tree.nearest_in_order(&qs, &rev), batch);
     }
 }

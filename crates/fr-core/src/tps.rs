@@ -18,6 +18,18 @@
 //! smoothness (regularised TPS): it minimises `Σ ‖f(pᵢ) − qᵢ‖² + λ·E(f)` with the bending
 //! energy `E = −tr(WᵀUW) ≥ 0`. The kernel r is conditionally *negative* definite, hence the
 //! minus sign on λ. Factor once with [`Tps::fit`], then [`Tps::warp`] many points.
+//!
+//! # Evaluation speed and precision
+//!
+//! [`Tps::warp`] (used by registration) evaluates in `f64` over blocks of [`LANES`] points held
+//! as structure of arrays, the landmark loop outside and the lanes inside, so the compiler
+//! issues full-width vector square roots (AVX-512 or AVX2, picked at run time, with a portable
+//! fallback). Each lane performs exactly the operations of [`Tps::apply`] in the same order
+//! (no fused multiply-adds), so the result is bit-identical to the scalar path on every
+//! machine and thread count. [`Tps::warp_f32`] evaluates the kernel sum in `f32`, relative to
+//! the centroid of the control points (about twice the vector width and a cheaper square
+//! root); its deviation from the `f64` path is a few 1e-5 of the control points' extent (see
+//! the tests), fine for previews and benchmarks, not used by registration.
 
 use glam::{DMat3, DVec3};
 use nalgebra::{DMatrix, Matrix3};
@@ -34,6 +46,145 @@ pub struct Tps {
     offset: DVec3,
     /// Linear part of the affine term: displacement += linear * v.
     linear: DMat3,
+    /// Centers and weights as structure of arrays, for the vector loops.
+    soa: Soa,
+}
+
+/// Points evaluated together by the vector loops of [`Tps::warp`] (two AVX-512 `f64` vectors).
+pub const LANES: usize = 16;
+/// Points per lane block of [`Tps::warp_f32`] (two AVX-512 `f32` vectors).
+const LANES32: usize = 32;
+
+/// Centers (`c*`) and weights (`w*`) by coordinate; `f32` copies relative to `origin`.
+#[derive(Debug, Clone, Default)]
+struct Soa {
+    c: [Vec<f64>; 3],
+    w: [Vec<f64>; 3],
+    origin: DVec3,
+    c32: [Vec<f32>; 3],
+    w32: [Vec<f32>; 3],
+}
+
+impl Soa {
+    fn new(centers: &[DVec3], weights: &[DVec3]) -> Soa {
+        let origin = centers.iter().copied().sum::<DVec3>() / centers.len().max(1) as f64;
+        let by = |v: &[DVec3], k: usize| v.iter().map(|p| p[k]).collect::<Vec<f64>>();
+        Soa {
+            c: [by(centers, 0), by(centers, 1), by(centers, 2)],
+            w: [by(weights, 0), by(weights, 1), by(weights, 2)],
+            origin,
+            c32: [0, 1, 2].map(|k| centers.iter().map(|p| (p[k] - origin[k]) as f32).collect()),
+            w32: [0, 1, 2].map(|k| weights.iter().map(|w| w[k] as f32).collect()),
+        }
+    }
+}
+
+/// Kernel sums of one block in `f64`: `acc[l] += Σᵢ wᵢ ‖p_l − cᵢ‖`, the same operations in the
+/// same order as [`Tps::displacement`] (so bit-identical), vectorised across the lanes.
+#[inline(always)]
+fn block_f64(soa: &Soa, p: &[[f64; LANES]; 3], acc: &mut [[f64; LANES]; 3]) {
+    let [cx, cy, cz] = &soa.c;
+    let [wx, wy, wz] = &soa.w;
+    let n = cx.len().min(cy.len()).min(cz.len()).min(wx.len()).min(wy.len()).min(wz.len());
+    let [ax, ay, az] = acc;
+    for i in 0..n {
+        let (cx, cy, cz, wx, wy, wz) = (cx[i], cy[i], cz[i], wx[i], wy[i], wz[i]);
+        for l in 0..LANES {
+            let dx = p[0][l] - cx;
+            let dy = p[1][l] - cy;
+            let dz = p[2][l] - cz;
+            let r = ((dx * dx) + (dy * dy) + (dz * dz)).sqrt();
+            ax[l] += wx * r;
+            ay[l] += wy * r;
+            az[l] += wz * r;
+        }
+    }
+}
+
+/// [`block_f64`] in `f32` (coordinates relative to the centers' centroid).
+#[inline(always)]
+fn block_f32(soa: &Soa, p: &[[f32; LANES32]; 3], acc: &mut [[f32; LANES32]; 3]) {
+    let [cx, cy, cz] = &soa.c32;
+    let [wx, wy, wz] = &soa.w32;
+    let n = cx.len().min(cy.len()).min(cz.len()).min(wx.len()).min(wy.len()).min(wz.len());
+    let [ax, ay, az] = acc;
+    for i in 0..n {
+        let (cx, cy, cz, wx, wy, wz) = (cx[i], cy[i], cz[i], wx[i], wy[i], wz[i]);
+        for l in 0..LANES32 {
+            let dx = p[0][l] - cx;
+            let dy = p[1][l] - cy;
+            let dz = p[2][l] - cz;
+            let r = (dx * dx + dy * dy + dz * dz).sqrt();
+            ax[l] += wx * r;
+            ay[l] += wy * r;
+            az[l] += wz * r;
+        }
+    }
+}
+
+/// Instruction sets the block loops are compiled for (picked once per call at run time).
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Isa {
+    Avx512,
+    Avx2,
+    Portable,
+}
+
+fn isa() -> Isa {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return Isa::Avx512;
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            return Isa::Avx2;
+        }
+    }
+    Isa::Portable
+}
+
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    use super::*;
+    // SAFETY (all four): callers check the features with `is_x86_feature_detected!` first.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn f64_avx512(soa: &Soa, p: &[[f64; LANES]; 3], acc: &mut [[f64; LANES]; 3]) {
+        block_f64(soa, p, acc)
+    }
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn f64_avx2(soa: &Soa, p: &[[f64; LANES]; 3], acc: &mut [[f64; LANES]; 3]) {
+        block_f64(soa, p, acc)
+    }
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn f32_avx512(soa: &Soa, p: &[[f32; LANES32]; 3], acc: &mut [[f32; LANES32]; 3]) {
+        block_f32(soa, p, acc)
+    }
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn f32_avx2(soa: &Soa, p: &[[f32; LANES32]; 3], acc: &mut [[f32; LANES32]; 3]) {
+        block_f32(soa, p, acc)
+    }
+}
+
+fn run_block_f64(isa: Isa, soa: &Soa, p: &[[f64; LANES]; 3], acc: &mut [[f64; LANES]; 3]) {
+    match isa {
+        // SAFETY: `isa()` detected the features.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { simd::f64_avx512(soa, p, acc) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { simd::f64_avx2(soa, p, acc) },
+        _ => block_f64(soa, p, acc),
+    }
+}
+
+fn run_block_f32(isa: Isa, soa: &Soa, p: &[[f32; LANES32]; 3], acc: &mut [[f32; LANES32]; 3]) {
+    match isa {
+        // SAFETY: `isa()` detected the features.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { simd::f32_avx512(soa, p, acc) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { simd::f32_avx2(soa, p, acc) },
+        _ => block_f32(soa, p, acc),
+    }
 }
 
 impl Tps {
@@ -85,7 +236,9 @@ impl Tps {
         let offset = row(k);
         // displacement_c += Σ_a A[a][c] v_a  →  linear matrix L with L * v; column a = row(k+1+a).
         let linear = DMat3::from_cols(row(k + 1), row(k + 2), row(k + 3));
-        Ok(Tps { centers: src.to_vec(), weights, offset, linear })
+        let weights: Vec<DVec3> = weights;
+        let soa = Soa::new(src, &weights);
+        Ok(Tps { centers: src.to_vec(), weights, offset, linear, soa })
     }
 
     /// The control points.
@@ -109,9 +262,56 @@ impl Tps {
         v + self.displacement(v)
     }
 
-    /// Warps every point, in parallel (order preserved).
+    /// Warps every point, in parallel (order preserved). Bit-identical to [`Tps::apply`] per
+    /// point, vectorised over blocks of [`LANES`] points (see the module docs).
     pub fn warp(&self, points: &[DVec3]) -> Vec<DVec3> {
-        points.par_iter().with_min_len(64).map(|&v| self.apply(v)).collect()
+        let mut out = vec![DVec3::ZERO; points.len()];
+        self.warp_into(points, &mut out);
+        out
+    }
+
+    /// [`Tps::warp`] into `out` (same length as `points`; panics otherwise), no allocation.
+    pub fn warp_into(&self, points: &[DVec3], out: &mut [DVec3]) {
+        assert_eq!(points.len(), out.len(), "Tps::warp_into: points and out differ in length");
+        let isa = isa();
+        out.par_chunks_mut(LANES).zip(points.par_chunks(LANES)).with_min_len(4).for_each(|(o, v)| {
+            let mut p = [[0.0f64; LANES]; 3];
+            let mut acc = [[0.0f64; LANES]; 3];
+            for (l, q) in v.iter().enumerate() {
+                let d = self.offset + self.linear * *q;
+                for k in 0..3 {
+                    p[k][l] = q[k];
+                    acc[k][l] = d[k];
+                }
+            }
+            run_block_f64(isa, &self.soa, &p, &mut acc);
+            for (l, (q, w)) in v.iter().zip(o.iter_mut()).enumerate() {
+                *w = *q + DVec3::new(acc[0][l], acc[1][l], acc[2][l]);
+            }
+        });
+    }
+
+    /// Warps every point with the kernel sum in `f32` (affine part in `f64`): faster, not
+    /// bit-identical to [`Tps::warp`]; see the module docs for its precision. Not used by
+    /// registration.
+    pub fn warp_f32(&self, points: &[DVec3]) -> Vec<DVec3> {
+        let isa = isa();
+        let o = self.soa.origin;
+        let mut out = vec![DVec3::ZERO; points.len()];
+        out.par_chunks_mut(LANES32).zip(points.par_chunks(LANES32)).with_min_len(2).for_each(|(out, v)| {
+            let mut p = [[0.0f32; LANES32]; 3];
+            let mut acc = [[0.0f32; LANES32]; 3];
+            for (l, q) in v.iter().enumerate() {
+                for k in 0..3 {
+                    p[k][l] = (q[k] - o[k]) as f32;
+                }
+            }
+            run_block_f32(isa, &self.soa, &p, &mut acc);
+            for (l, (q, w)) in v.iter().zip(out.iter_mut()).enumerate() {
+                *w = *q + self.offset + self.linear * *q + DVec3::new(acc[0][l] as f64, acc[1][l] as f64, acc[2][l] as f64);
+            }
+        });
+        out
     }
 
     /// Jacobian ∂v'/∂v of the warp at `v` (identity + Σ Wᵢ (v − pᵢ)ᵀ / ‖v − pᵢ‖ + Aᵀ).
@@ -222,6 +422,35 @@ mod tests {
         let pts = random_points(&mut rng, 100);
         let w = tps.warp(&pts);
         assert!(pts.iter().zip(&w).all(|(p, q)| tps.apply(*p) == *q));
+    }
+
+    #[test]
+    fn vector_paths_match_the_scalar_path() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        // Face-like scale (~200 mm), a 1000-landmark spline, a point count that is not a
+        // multiple of the lane count.
+        let src: Vec<DVec3> = random_points(&mut rng, 1000).iter().map(|p| *p * 20.0 - DVec3::splat(100.0)).collect();
+        let dst: Vec<DVec3> = src.iter().map(|&p| p + DVec3::new(rng.random(), rng.random(), rng.random()) * 3.0).collect();
+        let tps = Tps::fit(&src, &dst, 0.0).unwrap();
+        let pts: Vec<DVec3> = (0..1237).map(|_| DVec3::new(rng.random(), rng.random(), rng.random()) * 240.0 - DVec3::splat(120.0)).collect();
+        let w = tps.warp(&pts);
+        assert!(pts.iter().zip(&w).all(|(p, q)| tps.apply(*p) == *q), "warp is not bit-identical to apply");
+        // Every instruction-set variant gives the same bits.
+        let mut p = [[0.0; LANES]; 3];
+        for l in 0..LANES {
+            for k in 0..3 {
+                p[k][l] = pts[l][k];
+            }
+        }
+        let (mut a, mut b) = ([[1.0; LANES]; 3], [[1.0; LANES]; 3]);
+        block_f64(&tps.soa, &p, &mut a);
+        run_block_f64(isa(), &tps.soa, &p, &mut b);
+        assert_eq!(a, b);
+        // f32 evaluation: small deviation relative to the extent (240 mm).
+        let f = tps.warp_f32(&pts);
+        let dev = w.iter().zip(&f).map(|(a, b)| a.distance(*b)).fold(0.0, f64::max);
+        assert!(dev < 240.0 * 1e-4, "f32 deviation {dev}");
+        assert!(dev > 0.0, "f32 path suspiciously exact");
     }
 
     #[test]
