@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use fr_core::animation::{self, Method, RegionSet, RetargetParams, ScaleMode, TrainParams};
+use fr_core::animation::{self, FoldLayout, Method, RegionSet, RetargetParams, ScaleMode, TrainParams};
 use fr_core::io;
 use fr_core::pipeline::{self, InputNames, RegisterInput, RegisterParams};
 use fr_tests::assets;
@@ -24,7 +24,7 @@ fn marker_training_on_the_bundled_clip() {
     let t = &rig.training;
     let (seed, ridge, floor) = (t.seed_test.unwrap(), t.ridge_test.unwrap(), t.mvc_floor_test.unwrap());
     eprintln!(
-        "marker training: {} markers, {} regions, {} boundary / {} face vertices; held-out (121 clip frames): seed {:.1} %, ridge {:.1} % (λ_rel {:e}), MVC floor from the true boundary {:.1} %; mean displacement {:.4} cm",
+        "marker training: {} markers, {} regions, {} boundary / {} face vertices; held-out (121 clip frames): seed {:.2} %, ridge {:.2} % (λ_rel {:e}), MVC floor from the true boundary {:.2} %; mean displacement {:.4} cm",
         t.markers,
         regions.regions.len(),
         t.boundary_vertices,
@@ -35,26 +35,44 @@ fn marker_training_on_the_bundled_clip() {
         100.0 * floor.relative,
         ridge.mean_displacement_abs
     );
-    // Second protocol: first half of the clip → second half.
-    let (a, b) = clip.split_at(60);
-    let rig2 = animation::train(&rest, "ict", &regions, &markers, a, b, &TrainParams::default()).unwrap();
-    let t2 = &rig2.training;
+    let rep = regions.report();
+    let interior: usize = rep.iter().map(|r| r.mvc.interior_vertices).sum();
+    let negative: usize = rep.iter().map(|r| r.mvc.negative_weight_vertices).sum();
+    let outside: usize = rep.iter().map(|r| r.mvc.outside_projection).sum();
+    let min_w = rep.iter().map(|r| r.mvc.min_weight).fold(f64::INFINITY, f64::min);
     eprintln!(
-        "marker training (clip first half → second half): seed {:.1} %, ridge {:.1} %",
-        100.0 * t2.seed_test.unwrap().relative,
-        100.0 * t2.ridge_test.unwrap().relative
+        "MVC: {interior} interior vertices, {negative} with a negative weight (smallest weight {min_w:+.3}), {outside} projecting outside their loop (3-D MVC)"
+    );
+    // Second protocol: first half of the clip → second half (contiguous folds: neighbouring
+    // frames of a clip are nearly equal).
+    let (a, b) = clip.split_at(60);
+    let clip_params = TrainParams { fold_layout: FoldLayout::Blocks, ..Default::default() };
+    let rig2 = animation::train(&rest, "ict", &regions, &markers, a, b, &clip_params).unwrap();
+    let t2 = &rig2.training;
+    let (seed2, ridge2, floor2) = (t2.seed_test.unwrap().relative, t2.ridge_test.unwrap().relative, t2.mvc_floor_test.unwrap().relative);
+    eprintln!(
+        "marker training (clip first half → second half): seed {:.2} %, ridge {:.2} % (λ_rel {:e}), MVC floor {:.2} %",
+        100.0 * seed2,
+        100.0 * ridge2,
+        t2.ridge_lambda_rel,
+        100.0 * floor2
     );
     assert!((12..=20).contains(&t.markers));
-    // Measured (18 regions, 19 markers): seed 17.6 %, ridge 25.3 %, MVC floor 17.6 %; first half →
-    // second half: 31.0 % both. The aim (ridge ≤ 15 %) is not reached: the floor — MVC
-    // from the *true* boundary — is already 17.6 % with this region set, and the ridge λ chosen
-    // by cross-validation over single-expression poses (which must generalise to unseen
-    // expressions) is heavier than the clip's frames (mixtures of seen poses) need. The
-    // thresholds below are the measured figures with a small margin, to catch regressions.
-    assert!(floor.relative <= 0.20, "MVC floor {:.1} %", 100.0 * floor.relative);
-    assert!(seed.relative <= 0.20, "seed held-out error {:.1} % > 20 %", 100.0 * seed.relative);
-    assert!(ridge.relative <= 0.28, "ridge held-out error {:.1} % > 28 %", 100.0 * ridge.relative);
-    assert!(t2.seed_test.unwrap().relative <= 0.35 && t2.ridge_test.unwrap().relative <= 0.35);
+    // Measured with the bundled set (83 regions: the 18 anatomical ones split into parts of about
+    // 100 vertices; 20 markers placed greedily on the training poses), see
+    // crates/fr-core/examples/ict_regions.rs — 53 poses → clip: seed 7.30 %, ridge 13.44 %
+    // (λ_rel 10^-1.5), MVC floor 7.30 %; first half → second half: seed 22.79 %, ridge 22.79 %,
+    // floor 7.75 %. (Before, 18 regions and 19 landmark markers: seed 17.6 %, ridge 25.3 %, floor
+    // 17.6 %; half → half 31.0 % both.) Region set, markers and λ were chosen on training data
+    // only. Training is deterministic, so the bounds below are the measured figures plus 0.3
+    // percentage points: room for floating-point differences between platforms (SVD, Cholesky,
+    // summation order), not for a change of method or data; a regression fails them. The ridge
+    // figure must also meet the aim of 15 %.
+    let bound = |measured: f64| measured / 100.0 + 0.003;
+    assert!(floor.relative <= bound(7.30), "MVC floor {:.2} %", 100.0 * floor.relative);
+    assert!(seed.relative <= bound(7.30), "seed held-out error {:.2} %", 100.0 * seed.relative);
+    assert!(ridge.relative <= bound(13.44) && ridge.relative <= 0.15, "ridge held-out error {:.2} %", 100.0 * ridge.relative);
+    assert!(seed2 <= bound(22.79) && ridge2 <= bound(22.79) && floor2 <= bound(7.75), "half → half: seed {seed2}, ridge {ridge2}, floor {floor2}");
     // Rest pose reproduced exactly through the whole chain.
     let anim = animation::Animator::new(&rig, &rest, regions.clone()).unwrap();
     let z = anim.displacements(&[vec![DVec3::ZERO; markers.len()]], Method::Ridge);

@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::ValueEnum;
-use fr_core::animation::{self, Animator, Method, RegionSet, RetargetParams, ScaleMode, TrainParams};
+use fr_core::animation::{self, Animator, FoldLayout, Method, RegionSet, RetargetParams, ScaleMode, TrainParams};
 use fr_core::io::{self, GlbOptions, MorphAnimation};
 use fr_core::{Error, Mesh};
 use glam::DVec3;
@@ -282,7 +282,9 @@ pub fn train(args: &TrainArgs, started: Instant) -> Result<()> {
         test = animation::animation_displacements(&frames.fields, a)?;
     }
     let read_seconds = t_read.elapsed().as_secs_f64();
-    let params = TrainParams { default_method: args.method.into(), ..Default::default() };
+    // Morph targets are exchangeable poses; a folder of OBJ frames is a clip (contiguous folds).
+    let fold_layout = if args.frames.is_dir() { FoldLayout::Blocks } else { FoldLayout::Interleaved };
+    let params = TrainParams { default_method: args.method.into(), fold_layout, ..Default::default() };
     let rest_abs = std::fs::canonicalize(&args.rest).unwrap_or_else(|_| args.rest.clone());
     let rig = animation::train(&rest, &rest_abs.display().to_string(), &regions, &markers, &frames.fields, &test, &params)?;
     create_parent(&args.out)?;

@@ -181,6 +181,8 @@ fn bad_input_is_refused_with_exit_code_2() {
     let csv = d.join("traj.csv");
     clip_csv(&csv, 0..4);
     let text = std::fs::read_to_string(&csv).unwrap();
+    let names: Vec<String> = io::read_markers(&markers).unwrap().into_iter().map(|m| m.name).collect();
+    let (m0, m1) = (names[0].as_str(), names[1].as_str());
     let anim_out = d.join("anim.glb");
     let variant = |name: &str, f: &dyn Fn(&str) -> String| -> PathBuf {
         let p = d.join(name);
@@ -192,9 +194,9 @@ fn bad_input_is_refused_with_exit_code_2() {
     let nan = variant("nan.csv", &|t| {
         t.lines()
             .map(|l| {
-                if l.starts_with("1,brow_l,") {
+                if l.starts_with(&format!("1,{m0},")) {
                     let f: Vec<&str> = l.split(',').collect();
-                    format!("1,brow_l,NaN,{},{}", f[3], f[4])
+                    format!("1,{m0},NaN,{},{}", f[3], f[4])
                 } else {
                     l.to_string()
                 }
@@ -205,8 +207,8 @@ fn bad_input_is_refused_with_exit_code_2() {
     let nan_text = std::fs::read_to_string(&nan).unwrap();
     assert!(nan_text.contains("NaN"));
     expect_bad(&["animate", "--rig", s(&rig), "--markers", s(&nan), "--out", s(&anim_out)], &["non-finite", "nan.csv"], &anim_out);
-    let lacking = variant("lacking.csv", &|t| t.lines().filter(|l| !l.starts_with("1,chin,")).collect::<Vec<_>>().join("\n"));
-    expect_bad(&["animate", "--rig", s(&rig), "--markers", s(&lacking), "--out", s(&anim_out)], &["lacks", "chin"], &anim_out);
-    let unknown = variant("unknown.csv", &|t| t.replace(",chin,", ",chinny,"));
-    expect_bad(&["animate", "--rig", s(&rig), "--markers", s(&unknown), "--out", s(&anim_out)], &["chin"], &anim_out);
+    let lacking = variant("lacking.csv", &|t| t.lines().filter(|l| !l.starts_with(&format!("1,{m1},"))).collect::<Vec<_>>().join("\n"));
+    expect_bad(&["animate", "--rig", s(&rig), "--markers", s(&lacking), "--out", s(&anim_out)], &["lacks", m1], &anim_out);
+    let unknown = variant("unknown.csv", &|t| t.replace(&format!(",{m1},"), &format!(",{m1}_x,")));
+    expect_bad(&["animate", "--rig", s(&rig), "--markers", s(&unknown), "--out", s(&anim_out)], &[m1], &anim_out);
 }

@@ -8,16 +8,31 @@
 //! writes `regions.json` and `markers.json` into that folder (and, optionally, a front-view
 //! picture of the labels).
 //!
-//! Method: every region has seed points built from landmarks (brow points, lid points, lip
-//! points, points between landmarks for the cheeks and forehead, …). Each triangle takes the
-//! label of the nearest seed (3-D distance from its centroid), or none beyond 0.6 × the outer-eye
-//! distance (IOD), which leaves the ears, neck and back of the head out. Each region is then
-//! cleaned until it is a topological disc: only its largest edge-connected piece is kept,
-//! enclosed holes are filled, and "pinch" vertices (where the region touches itself at a vertex)
-//! are resolved by dropping the smaller fans. The boundary loop is the region's boundary edge
-//! cycle (counter-clockwise seen from outside; eye and mouth openings become parts of the lid
-//! and lip loops), and the interior its other vertices. The result is validated by
+//! Method. *Anatomical regions*: every region has seed points built from landmarks (brow
+//! points, lid points, lip points, points between landmarks for the cheeks and forehead, …). Each
+//! triangle takes the label of the nearest seed (3-D distance from its centroid), or none beyond
+//! 0.6 × the outer-eye distance (IOD), which leaves the ears, neck and back of the head out. Each
+//! region is then cleaned until it is a topological disc: only its largest edge-connected piece
+//! is kept, enclosed holes are filled, and "pinch" vertices (where the region touches itself at a
+//! vertex) are resolved by dropping the smaller fans. *Parts*: MVC from a region's loop cannot
+//! follow motion that varies inside it (the floor of the method), so each anatomical region is
+//! split into parts of about [`PART`] vertices (farthest-point seeds over its triangles, nearest
+//! seed), cleaned the same way within their region (pieces cleaning drops join a neighbouring part
+//! of the same region), and named `region.k`. The part size is the coarsest of those tried
+//! (50, 70, 100, 120, 150, 200, 300 vertices) whose MVC floor on the *training* poses (the 53 morph targets, interiors from
+//! their true boundary) is under 10 %. The boundary loop of each part is its boundary edge cycle
+//! (counter-clockwise seen from outside; eye and mouth openings become parts of the lid and lip
+//! loops), and the interior its other vertices. The result is validated by
 //! `fr_core::animation::RegionSet::new` before it is written.
+//!
+//! *Markers* ([`MARKERS`]): greedy forward selection, from the training poses only, of the
+//! vertex that most lowers the cross-validated error of the ridge map markers → boundary (see
+//! `greedy_markers`); candidates are front-facing face vertices. Each is named after its
+//! anatomical region.
+//!
+//! Finally the figures of the two marker-training protocols are printed (53 poses →
+//! the 121-frame clip; first half of the clip → second half), for information: nothing above
+//! depends on them.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -26,6 +41,11 @@ use fr_core::animation::RegionSet;
 use fr_core::io::{self, Marker, RegionFile, RegionSpec};
 use glam::DVec3;
 
+/// Vertices per part when an anatomical region is subdivided.
+const PART: usize = 100;
+/// Markers placed.
+const MARKERS: usize = 20;
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let dir = PathBuf::from(args.first().map(String::as_str).unwrap_or("assets/ict_face"));
@@ -33,7 +53,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let lms = io::read_source_landmarks(dir.join("landmarks.json"))?;
     let lm: HashMap<usize, DVec3> =
         lms.iter().filter_map(|l| l.name.strip_prefix("ibug_").and_then(|s| s.parse().ok()).map(|k: usize| (k, mesh.positions[l.vertex as usize]))).collect();
-    let lv: HashMap<usize, u32> = lms.iter().filter_map(|l| l.name.strip_prefix("ibug_").and_then(|s| s.parse().ok()).map(|k: usize| (k, l.vertex))).collect();
     let p = |k: usize| lm[&k];
     let lerp = |a: DVec3, b: DVec3, t: f64| a + (b - a) * t;
     let mean = |ks: &[usize]| ks.iter().map(|&k| p(k)).sum::<DVec3>() / ks.len() as f64;
@@ -84,78 +103,47 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         })
         .collect();
 
-    // Triangle adjacency across edges.
-    let mut half: HashMap<(u32, u32), usize> = HashMap::new();
-    for (f, t) in mesh.triangles.iter().enumerate() {
-        for k in 0..3 {
-            half.insert((t[k], t[(k + 1) % 3]), f);
+    let names: Vec<String> = seeds.iter().map(|(n, _)| n.to_string()).collect();
+    // The training poses: the bundled morph targets.
+    let poses = io::read_glb_morph_targets(dir.join("ict_face_expressions.glb"), &io::Limits::default())?.deltas;
+    let topo = Topo::new(&mesh);
+    // 1. Anatomical regions, cleaned to discs (what cleaning drops is left out of the face).
+    clean(&topo, &mut label, names.len(), None);
+    // 2. Each subdivided into parts of about `PART` vertices (farthest-point seeds over its
+    // triangle centroids, nearest seed), cleaned again within the anatomical region.
+    let mut sub = vec![-1i32; nt];
+    let mut parent: Vec<i32> = Vec::new();
+    let mut sub_names: Vec<String> = Vec::new();
+    for (r, name) in names.iter().enumerate() {
+        let tris: Vec<usize> = (0..nt).filter(|&f| label[f] == r as i32).collect();
+        let mut vs: Vec<u32> = tris.iter().flat_map(|&f| mesh.triangles[f]).collect();
+        vs.sort_unstable();
+        vs.dedup();
+        let k = vs.len().div_ceil(PART).max(1);
+        let cent: Vec<DVec3> = tris.iter().map(|&f| mesh.corners(f).iter().sum::<DVec3>() / 3.0).collect();
+        let sd: Vec<DVec3> = fr_core::spatial::farthest_point_sample(&cent, k).into_iter().map(|i| cent[i as usize]).collect();
+        let base = sub_names.len() as i32;
+        for (i, &f) in tris.iter().enumerate() {
+            let j = (0..sd.len()).min_by(|&a, &b| sd[a].distance(cent[i]).total_cmp(&sd[b].distance(cent[i]))).unwrap_or(0);
+            sub[f] = base + j as i32;
+        }
+        for j in 0..sd.len() {
+            sub_names.push(if sd.len() == 1 { name.clone() } else { format!("{name}.{}", j + 1) });
+            parent.push(r as i32);
         }
     }
-    let nbr = |f: usize| -> Vec<Option<usize>> {
-        let t = mesh.triangles[f];
-        (0..3).map(|k| half.get(&(t[(k + 1) % 3], t[k])).copied()).collect()
-    };
-    let nbrs: Vec<Vec<Option<usize>>> = (0..nt).map(nbr).collect();
-    let mut vtris: Vec<Vec<usize>> = vec![Vec::new(); mesh.positions.len()];
-    for (f, t) in mesh.triangles.iter().enumerate() {
-        for &v in t {
-            vtris[v as usize].push(f);
-        }
-    }
-
-    for _round in 0..20 {
-        let mut changed = false;
-        for r in 0..seeds.len() as i32 {
-            // 1. Largest connected piece.
-            let comps = components(nt, |f| label[f] == r, &nbrs);
-            if comps.len() > 1 {
-                let keep = comps.iter().enumerate().max_by_key(|(i, c)| (c.len(), usize::MAX - i)).map(|(i, _)| i).unwrap_or(0);
-                for (i, c) in comps.iter().enumerate() {
-                    if i != keep {
-                        for &f in c {
-                            label[f] = -1;
-                        }
-                        changed = true;
-                    }
-                }
-            }
-            // 2. Enclosed holes (pieces of other triangles not touching the mesh border).
-            let holes = components(nt, |f| label[f] != r, &nbrs);
-            for c in holes {
-                let touches_border = c.iter().any(|&f| nbrs[f].iter().any(Option::is_none));
-                let outside_neighbour = c.iter().any(|&f| nbrs[f].iter().flatten().any(|&g| label[g] != r && !c.contains(&g)));
-                if !touches_border && !outside_neighbour && c.len() < nt / 2 {
-                    for &f in &c {
-                        label[f] = r;
-                    }
-                    changed = true;
-                }
-            }
-            // 3. Pinch vertices: more than one fan of r's triangles around a vertex.
-            for v in 0..mesh.positions.len() {
-                let fans = fans_at(v as u32, &vtris[v], &mesh.triangles, &label, r, &half);
-                if fans.len() > 1 {
-                    let keep = fans.iter().enumerate().max_by_key(|(i, f)| (f.len(), usize::MAX - i)).map(|(i, _)| i).unwrap_or(0);
-                    for (i, fan) in fans.iter().enumerate() {
-                        if i != keep {
-                            for &f in fan {
-                                label[f] = -1;
-                            }
-                            changed = true;
-                        }
-                    }
-                }
-            }
-        }
-        if !changed {
-            break;
-        }
-    }
+    let mut label = sub;
+    clean(&topo, &mut label, sub_names.len(), Some(&parent));
+    let names = sub_names;
+    let half = &topo.half;
 
     // Loops.
     let mut regions = Vec::new();
-    for (r, (name, _)) in seeds.iter().enumerate() {
+    for (r, name) in names.iter().enumerate() {
         let r = r as i32;
+        if !label.contains(&r) {
+            continue;
+        }
         let mut next: HashMap<u32, u32> = HashMap::new();
         for (f, t) in mesh.triangles.iter().enumerate() {
             if label[f] != r {
@@ -207,44 +195,209 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         );
     }
     println!("{} regions, {} boundary vertices, {} face vertices of {}", set.regions.len(), set.boundary.len(), set.face.len(), mesh.positions.len());
+    let rep = set.report();
+    println!(
+        "MVC: {} interior vertices, {} with a negative weight (smallest {:+.3}), {} projecting outside their loop",
+        rep.iter().map(|r| r.mvc.interior_vertices).sum::<usize>(),
+        rep.iter().map(|r| r.mvc.negative_weight_vertices).sum::<usize>(),
+        rep.iter().map(|r| r.mvc.min_weight).fold(f64::INFINITY, f64::min),
+        rep.iter().map(|r| r.mvc.outside_projection).sum::<usize>()
+    );
     io::write_regions(dir.join("regions.json"), &file)?;
 
     // Markers: landmarks on the moving features, plus the centres of cheeks and forehead.
-    let mut markers: Vec<Marker> = [
-        ("brow_r", 19),
-        ("brow_l", 24),
-        ("upper_lid_r", 37),
-        ("upper_lid_l", 44),
-        ("lower_lid_r", 41),
-        ("lower_lid_l", 46),
-        ("nose_tip", 30),
-        ("mouth_corner_r", 48),
-        ("mouth_corner_l", 54),
-        ("upper_lip", 51),
-        ("lower_lip", 57),
-        ("upper_lip_inner", 62),
-        ("lower_lip_inner", 66),
-        ("chin", 8),
-        ("jaw_r", 4),
-        ("jaw_l", 12),
-    ]
-    .iter()
-    .map(|&(n, k)| Marker { name: n.to_string(), vertex: lv[&k] })
-    .collect();
-    for name in ["cheek_r", "cheek_l", "forehead"] {
-        let Some(r) = set.regions.iter().find(|r| r.name == name) else { continue };
-        let c = r.mvc.interior.iter().map(|&v| mesh.positions[v as usize]).sum::<DVec3>() / r.mvc.interior.len().max(1) as f64;
-        if let Some(&v) = r.mvc.interior.iter().min_by(|&&a, &&b| mesh.positions[a as usize].distance(c).total_cmp(&mesh.positions[b as usize].distance(c))) {
-            markers.push(Marker { name: name.to_string(), vertex: v });
-        }
+    // Markers: greedy selection over the training poses (see `greedy_markers`), each named after
+    // the anatomical region it lies in.
+    let chosen = greedy_markers(&mesh, &set, &poses, MARKERS);
+    let mut markers: Vec<Marker> = Vec::new();
+    for v in chosen {
+        let region = set
+            .regions
+            .iter()
+            .find(|r| r.mvc.interior.contains(&v))
+            .or_else(|| set.regions.iter().find(|r| r.mvc.boundary.contains(&v)))
+            .map_or("face", |r| r.name.split('.').next().unwrap_or("face"));
+        let k = markers.iter().filter(|m| m.name.rsplit_once('_').map(|(a, _)| a) == Some(region)).count() + 1;
+        markers.push(Marker { name: format!("{region}_{k}"), vertex: v });
     }
     io::write_markers(dir.join("markers.json"), &markers)?;
     println!("{} markers", markers.len());
 
     if let Some(png) = args.get(1) {
-        preview(&mesh, &label, png)?;
+        preview(&mesh, &label, &markers, png)?;
+    }
+    evaluate(&mesh, &dir, &set, &markers)?;
+    Ok(())
+}
+
+/// Prints the marker-training figures of the two protocols (train on the 53 poses, test
+/// on the clip; clip first half → second half), and the per-region MVC floor.
+fn evaluate(mesh: &fr_core::Mesh, dir: &std::path::Path, set: &RegionSet, markers: &[Marker]) -> Result<(), Box<dyn std::error::Error>> {
+    use fr_core::animation::{self, TrainParams};
+    let glb = dir.join("ict_face_expressions.glb");
+    if !glb.exists() {
+        return Ok(());
+    }
+    let ms = io::read_glb_morph_targets(&glb, &io::Limits::default())?;
+    let Some(a) = ms.animation.as_ref() else { return Ok(()) };
+    let clip = animation::animation_displacements(&ms.deltas, a)?;
+    let (h1, h2) = clip.split_at(clip.len() / 2);
+    let floor_of = |frames: &[Vec<DVec3>]| {
+        let p: Vec<Vec<DVec3>> =
+            frames.iter().map(|fr| set.displacements_from_boundary(&set.boundary.iter().map(|&b| fr[b as usize]).collect::<Vec<_>>())).collect();
+        animation::face_error(&set.face, &p, frames).relative
+    };
+    println!("training poses: MVC floor {:.1} %", 100.0 * floor_of(&ms.deltas));
+    for (name, tr, te, fold_layout) in
+        [("53 poses -> clip", &ms.deltas[..], &clip[..], animation::FoldLayout::Interleaved), ("clip half 1 -> half 2", h1, h2, animation::FoldLayout::Blocks)]
+    {
+        let rig = animation::train(mesh, "ict", set, markers, tr, te, &TrainParams { fold_layout, ..Default::default() })?;
+        let t = &rig.training;
+        let pc = |e: Option<animation::FaceError>| 100.0 * e.map_or(f64::NAN, |e| e.relative);
+        println!(
+            "{name}: seed {:.1} %  ridge {:.1} % (lambda_rel {:e})  MVC floor {:.1} %",
+            pc(t.seed_test),
+            pc(t.ridge_test),
+            t.ridge_lambda_rel,
+            pc(t.mvc_floor_test)
+        );
+        let best = t.cross_validation.iter().map(|c| c.cv_relative).fold(f64::INFINITY, f64::min);
+        println!(
+            "  ridge cross-validation error {:.1} %, training error seed {:.1} % ridge {:.1} %",
+            100.0 * best,
+            100.0 * t.seed_train.relative,
+            100.0 * t.ridge_train.relative
+        );
+    }
+    // Per-region floor on the clip.
+    let p: Vec<Vec<DVec3>> = clip.iter().map(|fr| set.displacements_from_boundary(&set.boundary.iter().map(|&b| fr[b as usize]).collect::<Vec<_>>())).collect();
+    let all = animation::face_error(&set.face, &p, &clip);
+    let total = all.mean_abs * set.face.len() as f64;
+    for r in &set.regions {
+        let e = animation::face_error(&r.mvc.interior, &p, &clip);
+        println!(
+            "  floor {:14} {:5.1} %  (mean displacement {:.4}, share of the face's error {:.1} %)",
+            r.name,
+            100.0 * e.relative,
+            e.mean_displacement_abs,
+            100.0 * e.mean_abs * r.mvc.interior.len() as f64 / total
+        );
     }
     Ok(())
+}
+
+/// Triangle adjacency of a mesh.
+struct Topo {
+    /// Half-edge (a → b) → triangle.
+    half: HashMap<(u32, u32), usize>,
+    /// Neighbour across each edge of each triangle.
+    nbrs: Vec<Vec<Option<usize>>>,
+    /// Triangles around each vertex.
+    vtris: Vec<Vec<usize>>,
+    triangles: Vec<[u32; 3]>,
+}
+
+impl Topo {
+    fn new(mesh: &fr_core::Mesh) -> Topo {
+        let mut half: HashMap<(u32, u32), usize> = HashMap::new();
+        for (f, t) in mesh.triangles.iter().enumerate() {
+            for k in 0..3 {
+                half.insert((t[k], t[(k + 1) % 3]), f);
+            }
+        }
+        let nbrs = mesh.triangles.iter().map(|t| (0..3).map(|k| half.get(&(t[(k + 1) % 3], t[k])).copied()).collect()).collect();
+        let mut vtris: Vec<Vec<usize>> = vec![Vec::new(); mesh.positions.len()];
+        for (f, t) in mesh.triangles.iter().enumerate() {
+            for &v in t {
+                vtris[v as usize].push(f);
+            }
+        }
+        Topo { half, nbrs, vtris, triangles: mesh.triangles.clone() }
+    }
+}
+
+/// Cleans every label 0..n to a topological disc: keeps its largest edge-connected piece, fills
+/// enclosed holes, resolves pinch vertices by keeping the largest fan. What is dropped becomes
+/// -1, or, with `parent` (label → group), joins the neighbouring label of the same group it
+/// shares most edges with.
+fn clean(topo: &Topo, label: &mut [i32], n: usize, parent: Option<&[i32]>) {
+    let nt = label.len();
+    let nbrs = &topo.nbrs;
+    let drop = |label: &mut [i32], fs: &[usize], r: i32| {
+        for &f in fs {
+            label[f] = -1;
+        }
+        let Some(parent) = parent else { return };
+        // Reassign, repeatedly, from neighbours of the same group (not r).
+        let mut left: Vec<usize> = fs.to_vec();
+        while !left.is_empty() {
+            let mut next = Vec::new();
+            let before = left.len();
+            for &f in &left {
+                let mut count: Vec<(i32, usize)> = Vec::new();
+                for g in nbrs[f].iter().flatten() {
+                    let l = label[*g];
+                    if l >= 0 && l != r && parent[l as usize] == parent[r as usize] {
+                        match count.iter_mut().find(|c| c.0 == l) {
+                            Some(c) => c.1 += 1,
+                            None => count.push((l, 1)),
+                        }
+                    }
+                }
+                match count.iter().max_by_key(|c| (c.1, -c.0)) {
+                    Some(&(l, _)) => label[f] = l,
+                    None => next.push(f),
+                }
+            }
+            if next.len() == before {
+                break;
+            }
+            left = next;
+        }
+    };
+    for _round in 0..30 {
+        let mut changed = false;
+        for r in 0..n as i32 {
+            // 1. Largest connected piece.
+            let comps = components(nt, |f| label[f] == r, nbrs);
+            if comps.len() > 1 {
+                let keep = comps.iter().enumerate().max_by_key(|(i, c)| (c.len(), usize::MAX - i)).map(|(i, _)| i).unwrap_or(0);
+                for (i, c) in comps.iter().enumerate() {
+                    if i != keep {
+                        drop(label, c, r);
+                        changed = true;
+                    }
+                }
+            }
+            // 2. Enclosed holes (pieces of other triangles not touching the mesh border).
+            let holes = components(nt, |f| label[f] != r, nbrs);
+            for c in holes {
+                let touches_border = c.iter().any(|&f| nbrs[f].iter().any(Option::is_none));
+                if !touches_border && c.len() < nt / 2 {
+                    for &f in &c {
+                        label[f] = r;
+                    }
+                    changed = true;
+                }
+            }
+            // 3. Pinch vertices: more than one fan of r's triangles around a vertex.
+            for v in 0..topo.vtris.len() {
+                let fans = fans_at(v as u32, &topo.vtris[v], &topo.triangles, label, r, &topo.half);
+                if fans.len() > 1 {
+                    let keep = fans.iter().enumerate().max_by_key(|(i, f)| (f.len(), usize::MAX - i)).map(|(i, _)| i).unwrap_or(0);
+                    for (i, fan) in fans.iter().enumerate() {
+                        if i != keep {
+                            drop(label, fan, r);
+                            changed = true;
+                        }
+                    }
+                }
+            }
+        }
+        if !changed {
+            break;
+        }
+    }
 }
 
 /// Edge-connected components of the triangles where `inside` holds (deterministic order).
@@ -310,7 +463,7 @@ fn fans_at(v: u32, tris: &[usize], triangles: &[[u32; 3]], label: &[i32], r: i32
 }
 
 /// Front-view picture of the labels (orthographic x–y), for checking by eye.
-fn preview(mesh: &fr_core::Mesh, label: &[i32], path: &str) -> Result<(), Box<dyn std::error::Error>> {
+fn preview(mesh: &fr_core::Mesh, label: &[i32], markers: &[Marker], path: &str) -> Result<(), Box<dyn std::error::Error>> {
     let b = mesh.bounds();
     let (w, h) = (600u32, 900u32);
     let s = (w as f64 / (b.max.x - b.min.x)).min(h as f64 / (b.max.y - b.min.y));
@@ -354,6 +507,86 @@ fn preview(mesh: &fr_core::Mesh, label: &[i32], path: &str) -> Result<(), Box<dy
             }
         }
     }
+    for m in markers {
+        let p = mesh.positions[m.vertex as usize];
+        let (x, y) = (((p.x - b.min.x) * s) as i64, ((b.max.y - p.y) * s) as i64);
+        for dy in -3..=3 {
+            for dx in -3..=3 {
+                let (px, py) = (x + dx, y + dy);
+                if px >= 0 && py >= 0 && (px as u32) < w && (py as u32) < h {
+                    img.put_pixel(px as u32, py as u32, image::Rgba([0, 0, 0, 255]));
+                }
+            }
+        }
+    }
     io::save_png(path, &img)?;
     Ok(())
+}
+
+/// Greedy forward selection of `k` marker vertices: each step adds the candidate that minimises
+/// the 5-fold (interleaved, as training does) cross-validated squared boundary error of the ridge
+/// map markers → boundary over the training poses, at the best λ of a small grid (relative to
+/// tr(U Uᵀ)/3M, as training). Candidates: a farthest-point sample of 600 front-facing face
+/// vertices (normal z > 0.3). Squared errors are computed in the boundary's principal
+/// coordinates (Y = Σ Qᵀ of the boundary matrix V's SVD), which preserves them.
+fn greedy_markers(mesh: &fr_core::Mesh, set: &RegionSet, poses: &[Vec<DVec3>], k: usize) -> Vec<u32> {
+    use nalgebra::DMatrix;
+    let f = poses.len();
+    let normals = mesh.vertex_normals();
+    let front: Vec<u32> = set.face.iter().copied().filter(|&v| normals[v as usize].z > 0.3).collect();
+    let pts: Vec<DVec3> = front.iter().map(|&v| mesh.positions[v as usize]).collect();
+    let cand: Vec<u32> = fr_core::spatial::farthest_point_sample(&pts, 600).into_iter().map(|i| front[i as usize]).collect();
+    // Boundary targets in reduced coordinates Y = Σ Qᵀ (squared errors preserved).
+    let mut v = DMatrix::<f64>::zeros(3 * set.boundary.len(), f);
+    for (j, p) in poses.iter().enumerate() {
+        for (i, &b) in set.boundary.iter().enumerate() {
+            for c in 0..3 {
+                v[(3 * i + c, j)] = p[b as usize][c];
+            }
+        }
+    }
+    let svd = v.svd(false, true);
+    let y = DMatrix::from_diagonal(&svd.singular_values) * svd.v_t.unwrap();
+    let folds: Vec<Vec<usize>> = (0..5).map(|q| (0..f).filter(|i| i % 5 == q).collect()).collect();
+    let gram = |v: u32| -> DMatrix<f64> {
+        let mut g = DMatrix::<f64>::zeros(f, f);
+        for a in 0..f {
+            for b in 0..f {
+                g[(a, b)] = poses[a][v as usize].dot(poses[b][v as usize]);
+            }
+        }
+        g
+    };
+    let grams: Vec<DMatrix<f64>> = cand.iter().map(|&c| gram(c)).collect();
+    let score = |kmat: &DMatrix<f64>, m: usize| -> f64 {
+        let scale = kmat.trace() / (3 * m) as f64;
+        let mut best = f64::INFINITY;
+        for rel in [1e-3, 1e-2, 3e-2, 1e-1, 3e-1, 1.0] {
+            let lam = rel * scale;
+            let mut e = 0.0;
+            for te in &folds {
+                let tr: Vec<usize> = (0..f).filter(|i| !te.contains(i)).collect();
+                let mut ktr = kmat.select_rows(&tr).select_columns(&tr);
+                for i in 0..tr.len() {
+                    ktr[(i, i)] += lam;
+                }
+                let kte = kmat.select_rows(&tr).select_columns(te);
+                let Some(ch) = ktr.cholesky() else { return f64::INFINITY };
+                let pred = y.select_columns(&tr) * ch.solve(&kte);
+                e += (pred - y.select_columns(te)).norm_squared();
+            }
+            best = best.min(e);
+        }
+        best
+    };
+    let mut chosen: Vec<usize> = Vec::new();
+    let mut kmat = DMatrix::<f64>::zeros(f, f);
+    for step in 0..k {
+        let (bi, bs) =
+            (0..cand.len()).filter(|i| !chosen.contains(i)).map(|i| (i, score(&(&kmat + &grams[i]), step + 1))).min_by(|a, b| a.1.total_cmp(&b.1)).unwrap();
+        chosen.push(bi);
+        kmat += &grams[bi];
+        eprintln!("greedy marker {step}: vertex {} cv {:.4}", cand[bi], bs / y.norm_squared());
+    }
+    chosen.into_iter().map(|i| cand[i]).collect()
 }

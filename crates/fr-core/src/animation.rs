@@ -400,15 +400,38 @@ pub enum Method {
     Ridge,
 }
 
+/// How cross-validation deals the training frames into k folds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FoldLayout {
+    /// Frame i in fold i mod k: for exchangeable examples (single-expression poses).
+    #[default]
+    Interleaved,
+    /// k contiguous blocks in frame order (frame i of F in fold ⌊i k / F⌋): for the frames of a
+    /// clip, whose neighbours are nearly equal and would otherwise sit on both sides of a split.
+    Blocks,
+}
+
+impl FoldLayout {
+    fn fold(self, i: usize, k: usize, f: usize) -> usize {
+        match self {
+            FoldLayout::Interleaved => i % k,
+            FoldLayout::Blocks => i * k / f,
+        }
+    }
+}
+
 /// Training parameters.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainParams {
     /// Ridge λ candidates, relative to the mean squared marker displacement per coordinate
-    /// (`tr(U Uᵀ) / 3M`). Default 10⁻⁸ … 10² by decades.
+    /// (`tr(U Uᵀ) / 3M`). Default 10⁻⁶ … 10² by quarter decades.
     pub ridge_lambdas: Vec<f64>,
-    /// Cross-validation folds over the training frames (frame i in fold i mod k). Default 5.
+    /// Cross-validation folds over the training frames. Default 5.
     pub folds: usize,
+    /// How frames are dealt into the folds. Default interleaved (example poses, in any order).
+    pub fold_layout: FoldLayout,
     /// Singular values below `pinv_rtol × σ_max` are dropped in the seed method's
     /// pseudo-inverses. Default 1e-6.
     pub pinv_rtol: f64,
@@ -418,7 +441,13 @@ pub struct TrainParams {
 
 impl Default for TrainParams {
     fn default() -> Self {
-        TrainParams { ridge_lambdas: (-8..=2).map(|e| 10f64.powi(e)).collect(), folds: 5, pinv_rtol: 1e-6, default_method: Method::Ridge }
+        TrainParams {
+            ridge_lambdas: (-24..=8).map(|e| 10f64.powf(e as f64 / 4.0)).collect(),
+            folds: 5,
+            fold_layout: FoldLayout::Interleaved,
+            pinv_rtol: 1e-6,
+            default_method: Method::Ridge,
+        }
     }
 }
 
@@ -561,15 +590,18 @@ fn pinv(m: &DMatrix<f64>, rtol: f64) -> Result<(DMatrix<f64>, usize)> {
 }
 
 fn ridge_map(u: &DMatrix<f64>, v: &DMatrix<f64>, lambda: f64) -> Result<DMatrix<f64>> {
-    // B = V Uᵀ (U Uᵀ + λI)⁻¹  ⇔  (U Uᵀ + λI) Bᵀ = U Vᵀ.
-    let mut g = u * u.transpose();
+    ridge_solve(&(u * u.transpose()), &(u * v.transpose()), lambda)
+}
+
+/// B = V Uᵀ (U Uᵀ + λI)⁻¹  ⇔  (U Uᵀ + λI) Bᵀ = U Vᵀ, from `uut` = U Uᵀ and `uvt` = U Vᵀ.
+fn ridge_solve(uut: &DMatrix<f64>, uvt: &DMatrix<f64>, lambda: f64) -> Result<DMatrix<f64>> {
+    let mut g = uut.clone();
     for i in 0..g.nrows() {
         g[(i, i)] += lambda;
     }
-    let rhs = u * v.transpose();
     let sol = match g.clone().cholesky() {
-        Some(c) => c.solve(&rhs),
-        None => g.lu().solve(&rhs).ok_or_else(|| Error::numerical("markers", "the ridge system is singular"))?,
+        Some(c) => c.solve(uvt),
+        None => g.lu().solve(uvt).ok_or_else(|| Error::numerical("markers", "the ridge system is singular"))?,
     };
     Ok(sol.transpose())
 }
@@ -661,21 +693,26 @@ pub fn train(
     let f = train_frames.len();
     let k = params.folds.min(f);
     let scale = (&u * u.transpose()).trace() / u.nrows() as f64;
-    let mut cv = Vec::new();
-    for &rel in &params.ridge_lambdas {
-        let lam = rel * scale;
-        let (mut e, mut d) = (0.0, 0.0);
-        for fold in 0..k {
-            let tr: Vec<usize> = (0..f).filter(|i| i % k != fold).collect();
-            let te: Vec<usize> = (0..f).filter(|i| i % k == fold).collect();
-            let b = ridge_map(&u.select_columns(&tr), &v.select_columns(&tr), lam)?;
-            let p = &b * u.select_columns(&te);
-            let (ee, dd) = boundary_error(&p, &v.select_columns(&te));
-            e += ee;
-            d += dd;
+    // Per fold: the training part's U Uᵀ and U Vᵀ once, then every λ.
+    let mut sums = vec![(0.0, 0.0); params.ridge_lambdas.len()];
+    for fold in 0..k {
+        let tr: Vec<usize> = (0..f).filter(|&i| params.fold_layout.fold(i, k, f) != fold).collect();
+        let te: Vec<usize> = (0..f).filter(|&i| params.fold_layout.fold(i, k, f) == fold).collect();
+        let (utr, ute, vte) = (u.select_columns(&tr), u.select_columns(&te), v.select_columns(&te));
+        let (g, rhs) = (&utr * utr.transpose(), &utr * v.select_columns(&tr).transpose());
+        for (li, &rel) in params.ridge_lambdas.iter().enumerate() {
+            let b = ridge_solve(&g, &rhs, rel * scale)?;
+            let (ee, dd) = boundary_error(&(&b * &ute), &vte);
+            sums[li].0 += ee;
+            sums[li].1 += dd;
         }
-        cv.push(CvPoint { lambda_rel: rel, lambda_abs: lam, cv_relative: if d > 0.0 { e / d } else { 0.0 } });
     }
+    let cv: Vec<CvPoint> = params
+        .ridge_lambdas
+        .iter()
+        .zip(&sums)
+        .map(|(&rel, &(e, d))| CvPoint { lambda_rel: rel, lambda_abs: rel * scale, cv_relative: if d > 0.0 { e / d } else { 0.0 } })
+        .collect();
     let best = cv.iter().min_by(|a, b| a.cv_relative.total_cmp(&b.cv_relative)).copied().ok_or_else(|| Error::numerical("markers", "no λ candidate"))?;
     let ridge = ridge_map(&u, &v, best.lambda_abs)?;
 
@@ -996,6 +1033,18 @@ mod tests {
         // Rest pose exactly.
         let z = rs.displacements_from_boundary(&vec![DVec3::ZERO; rs.boundary.len()]);
         assert!(z.iter().all(|v| *v == DVec3::ZERO));
+    }
+
+    #[test]
+    fn fold_layouts() {
+        let (k, f) = (5, 53);
+        let blocks: Vec<usize> = (0..f).map(|i| FoldLayout::Blocks.fold(i, k, f)).collect();
+        assert!(blocks.windows(2).all(|w| w[0] <= w[1]) && blocks[0] == 0 && blocks[f - 1] == k - 1);
+        for q in 0..k {
+            let n = blocks.iter().filter(|&&b| b == q).count();
+            assert!((10..=11).contains(&n), "fold {q}: {n} frames");
+        }
+        assert_eq!((0..7).map(|i| FoldLayout::Interleaved.fold(i, k, f)).collect::<Vec<_>>(), vec![0, 1, 2, 3, 4, 0, 1]);
     }
 
     #[test]
