@@ -7,7 +7,10 @@ dir=${1:?registration folder}
 out=${2:?output png}
 bin=${3:-target/debug/fr-viewer}
 wait_s=${4:-8}
-display=:$((90 + RANDOM % 9))
+# A display nobody uses (an Xvfb killed hard leaves its lock file and socket behind).
+n=$((100 + RANDOM % 400))
+while [ -e "/tmp/.X$n-lock" ] || [ -e "/tmp/.X11-unix/X$n" ]; do n=$((n + 1)); done
+display=:$n
 Xvfb "$display" -screen 0 1280x800x24 -nolisten tcp &
 xvfb_pid=$!
 viewer_pid=

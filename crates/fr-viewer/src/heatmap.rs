@@ -79,14 +79,12 @@ mod tests {
 
     #[test]
     fn ramp_ends_and_clamps() {
-        assert_eq!(colormap(0.0), RAMP[0]);
-        assert_eq!(colormap(1.0), RAMP[4]);
-        assert_eq!(colormap(7.0), RAMP[4]);
-        assert_eq!(colormap(-1.0), RAMP[0]);
-        let m = colormap(0.125);
-        for c in 0..3 {
-            assert!((m[c] - 0.5 * (RAMP[0][c] + RAMP[1][c])).abs() < 1e-6);
-        }
+        let near = |a: [f32; 3], b: [f32; 3]| (0..3).all(|c| (a[c] - b[c]).abs() < 1e-6);
+        assert!(near(colormap(0.0), RAMP[0]) && near(colormap(-1.0), RAMP[0]));
+        assert!(near(colormap(1.0), RAMP[4]) && near(colormap(7.0), RAMP[4]));
+        assert!(near(colormap(0.125), std::array::from_fn(|c| 0.5 * (RAMP[0][c] + RAMP[1][c]))));
+        assert!(near(colormap(0.5), RAMP[2]));
+        assert_eq!(colormap(f32::NAN), [0.3, 0.3, 0.3]);
     }
 
     #[test]

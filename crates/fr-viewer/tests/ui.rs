@@ -107,27 +107,16 @@ fn a_bad_folder_shows_an_error_and_the_session_stays_usable() {
 
 #[test]
 fn dragging_a_landmark_in_the_view_moves_it_and_ctrl_z_undoes_it() {
-    use egui::{Key, Modifiers, vec2};
+    use egui::{Key, Modifiers};
     let d = common::fresh_dir("ui-drag");
     common::write_small_registration(&d);
     let mut h = harness(Some(d));
     h.run();
-    let rect = h.state().view_rect.expect("the view was laid out");
     let (before, fitted_before) = {
         let s = h.state().scene.as_ref().unwrap();
         (s.target_landmarks[0].point(), s.fitted.positions.clone())
     };
-    let (x, y, _) = h.state().camera.project(before, rect.width(), rect.height()).unwrap();
-    let p = rect.min + vec2(x, y);
-    h.hover_at(p);
-    h.step();
-    h.drag_at(p);
-    h.step();
-    for k in 1..=10 {
-        h.hover_at(p + vec2(2.0 * k as f32, 0.0));
-        h.step();
-    }
-    h.drop_at(p + vec2(20.0, 0.0));
+    drag_landmark_0(&mut h);
     settle(&mut h);
     {
         let s = h.state().scene.as_ref().unwrap();

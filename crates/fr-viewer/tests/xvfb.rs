@@ -14,6 +14,15 @@ struct KillOnDrop(Child);
 
 impl Drop for KillOnDrop {
     fn drop(&mut self) {
+        // SIGTERM first, so Xvfb removes its lock file and socket; SIGKILL if it lingers.
+        let _ = Command::new("kill").args(["-TERM", &self.0.id().to_string()]).status();
+        let t = Instant::now();
+        while t.elapsed() < Duration::from_secs(3) {
+            if self.0.try_wait().is_ok_and(|s| s.is_some()) {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
@@ -40,7 +49,9 @@ fn drag_a_landmark_in_the_real_window_and_save() {
     }
     let d = common::fresh_dir("xvfb-e2e");
     common::write_small_registration(&d);
-    let n = 50 + std::process::id() % 40;
+    // A display nobody uses: no lock file or socket (an Xvfb killed hard leaves both behind).
+    let free = |n: u32| !std::path::Path::new(&format!("/tmp/.X{n}-lock")).exists() && !std::path::Path::new(&format!("/tmp/.X11-unix/X{n}")).exists();
+    let n = (0..400).map(|k| 100 + (std::process::id() + k) % 400).find(|&n| free(n)).expect("a free X display number");
     let display = format!(":{n}");
     let _xvfb = KillOnDrop(
         Command::new("Xvfb")
