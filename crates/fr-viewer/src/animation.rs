@@ -37,7 +37,7 @@ impl Animation {
         if let Some(w) = clip.weights.iter().find(|w| w.len() != deltas.len()) {
             return Err(format!("{what}: animation `{}` has {} weights per key for {} morph targets", clip.name, w.len(), deltas.len()));
         }
-        if clip.times.windows(2).any(|w| !(w[1] > w[0])) || clip.times.iter().any(|t| !t.is_finite()) {
+        if clip.times.windows(2).any(|w| w[1].partial_cmp(&w[0]) != Some(std::cmp::Ordering::Greater)) || clip.times.iter().any(|t| !t.is_finite()) {
             return Err(format!("{what}: animation `{}` key times are not finite and increasing", clip.name));
         }
         Ok(Animation { path, names, deltas, clip })

@@ -131,8 +131,11 @@ fn layer_pull(layer: Layer) -> f32 {
 /// Pull of the wireframe overlay, same units.
 const WIRE_PULL: f32 = 2e-3;
 
+/// Heatmap colouring of an upload: (heatmap geometry version, range bits).
+type HeatKey = (u64, u64);
+
 /// (geometry version, landmark positions, selection, camera origin, heatmap colouring) of an upload.
-type UploadKey = (u64, Vec<[f64; 3]>, Option<usize>, DVec3, Option<(u64, u64)>);
+type UploadKey = (u64, Vec<[f64; 3]>, Option<usize>, DVec3, Option<HeatKey>);
 
 /// How a mesh's GPU vertices come from its vertices: one per distinct (vertex, UV corner) pair.
 struct Corners {
@@ -455,7 +458,7 @@ impl SceneRenderer {
 
     /// The fitted mesh's heatmap colours when the heatmap is shown and computed, keyed by
     /// (heatmap geometry version, range bits).
-    fn heat_colors(&self, scene: &Scene) -> Option<((u64, u64), Vec<[f32; 4]>)> {
+    fn heat_colors(&self, scene: &Scene) -> Option<(HeatKey, Vec<[f32; 4]>)> {
         if scene.view.shading != Shading::Heatmap {
             return None;
         }

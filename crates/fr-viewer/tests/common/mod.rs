@@ -116,7 +116,7 @@ fn grid_uvs(mesh: &mut Mesh, n: usize) {
 /// A checkerboard texture: `cells × cells` squares of `a` and `b`.
 pub fn checker(size: u32, cells: u32, a: [u8; 3], b: [u8; 3]) -> image::RgbaImage {
     image::RgbaImage::from_fn(size, size, |x, y| {
-        let c = if (x * cells / size + y * cells / size) % 2 == 0 { a } else { b };
+        let c = if (x * cells / size + y * cells / size).is_multiple_of(2) { a } else { b };
         image::Rgba([c[0], c[1], c[2], 255])
     })
 }
