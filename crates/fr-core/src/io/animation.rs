@@ -220,10 +220,10 @@ pub fn read_marker_csv(path: impl AsRef<Path>) -> Result<MarkerTrajectories> {
     let mut prev: Option<i64> = None;
     let mut out = MarkerTrajectories { markers: markers.clone(), ..Default::default() };
     for (&f, (line_no, map)) in &frames {
-        if let Some(p) = prev {
-            if f != p + 1 {
-                return Err(Error::input(display(path), format!("missing frames: frame {p} is followed by frame {f}")));
-            }
+        if let Some(p) = prev
+            && f != p + 1
+        {
+            return Err(Error::input(display(path), format!("missing frames: frame {p} is followed by frame {f}")));
         }
         prev = Some(f);
         if map.len() != markers.len() {
