@@ -28,8 +28,12 @@
 //! (no fused multiply-adds), so the result is bit-identical to the scalar path on every
 //! machine and thread count. [`Tps::warp_f32`] evaluates the kernel sum in `f32`, relative to
 //! the centroid of the control points (about twice the vector width and a cheaper square
-//! root); its deviation from the `f64` path is a few 1e-5 of the control points' extent (see
-//! the tests), fine for previews and benchmarks, not used by registration.
+//! root); its deviation from the `f64` path stays below 1e-5 of the extent of the data in the
+//! benchmarks (8.8e-4 mm on a 230 mm head at K = 1000, `bench/RESULTS.md`; the unit test bounds
+//! it by 1e-4), fine for previews and benchmarks, not used by registration.
+
+// `!(x > 0.0)` and friends are deliberate: they are also true for NaN, which must be rejected.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use glam::{DMat3, DVec3};
 use nalgebra::{DMatrix, Matrix3};

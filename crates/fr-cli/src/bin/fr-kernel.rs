@@ -298,7 +298,7 @@ fn read_matrix4(path: &Path) -> Result<Similarity> {
     }
     let m = DMat3::from_cols(DVec3::new(v[0], v[4], v[8]), DVec3::new(v[1], v[5], v[9]), DVec3::new(v[2], v[6], v[10]));
     let scale = m.determinant().cbrt();
-    if !(scale > 0.0) {
+    if scale.is_nan() || scale <= 0.0 {
         bail!("{}: the 3×3 part is not a rotation", path.display());
     }
     Ok(Similarity { rotation: m * (1.0 / scale), translation: DVec3::new(v[3], v[7], v[11]), scale })
