@@ -96,29 +96,37 @@ fn registration_with_target_landmarks_meets_the_golden_figures() {
 
 #[test]
 fn ict_onto_lee_perry_smith_automatically() {
+    // With and without the ICT face's shape basis (identity modes + expression blendshapes).
     let dir = assets().join("lee_perry_smith");
-    let reg = register(
-        &assets().join("ict_face/ict_face_neutral.obj"),
-        &assets().join("ict_face/landmarks.json"),
-        &dir.join("lee_perry_smith.obj"),
-        None,
-        Mode::Refined,
-    );
     let approx = io::read_target_landmarks(dir.join("landmarks_approx.json")).unwrap();
     let iod = iod(&approx);
-    let errs: Vec<f64> = approx.iter().map(|a| reg.target_landmarks.iter().find(|f| f.name == a.name).unwrap().point().distance(a.point()) / iod).collect();
-    let lm = median(errs.clone());
-    let surf = reg.report.surface_error.median;
-    eprintln!(
-        "ICT → Lee: 14 approximate landmarks median {:.2} % IOD (max {:.2}), surface median {:.4} % D over {} vertices",
-        100.0 * lm,
-        100.0 * errs.iter().cloned().fold(0.0, f64::max),
-        100.0 * surf,
-        reg.report.surface_error.count
-    );
-    assert!(lm <= 0.06, "landmark median {:.2} % IOD", 100.0 * lm);
-    assert!(surf <= 0.001, "surface median {:.4} % D", 100.0 * surf);
-    assert!(reg.report.surface_error.count > 5000, "face area too small: {}", reg.report.surface_error.count);
+    for basis in [Vec::new(), fr_tests::ict_basis()] {
+        let reg = fr_tests::register_with_basis(
+            &assets().join("ict_face/ict_face_neutral.obj"),
+            &assets().join("ict_face/landmarks.json"),
+            &dir.join("lee_perry_smith.obj"),
+            None,
+            &basis,
+            Mode::Refined,
+        );
+        let errs: Vec<f64> = approx.iter().map(|a| reg.target_landmarks.iter().find(|f| f.name == a.name).unwrap().point().distance(a.point()) / iod).collect();
+        let lm = median(errs.clone());
+        let e = &reg.report.surface_error;
+        eprintln!(
+            "ICT → Lee ({}): 14 approximate landmarks median {:.2} % IOD (max {:.2}), surface median {:.4} mean {:.4} p95 {:.4} % D over {} vertices",
+            if basis.is_empty() { "no basis" } else { "with the shape basis" },
+            100.0 * lm,
+            100.0 * errs.iter().cloned().fold(0.0, f64::max),
+            100.0 * e.median,
+            100.0 * e.mean,
+            100.0 * e.p95,
+            e.count
+        );
+        // The approximate landmarks are ±2–3 mm (≈ 3–5 % IOD) themselves: 6 % is the limit.
+        assert!(lm <= 0.06, "landmark median {:.2} % IOD", 100.0 * lm);
+        assert!(e.median <= 0.001, "surface median {:.4} % D", 100.0 * e.median);
+        assert!(e.count > 5000, "face area too small: {}", e.count);
+    }
 }
 
 #[test]

@@ -42,6 +42,16 @@ pub fn cases() -> Vec<Case> {
 
 /// Registers `src` onto `tgt` with fr-core's pipeline (default parameters but `mode`).
 pub fn register(src: &Path, src_lm: &Path, tgt: &Path, tgt_lm: Option<&Path>, mode: Mode) -> Registration {
+    register_with_basis(src, src_lm, tgt, tgt_lm, &[], mode)
+}
+
+/// The bundled ICT face's shape basis files: its 40 identity modes and 53 expression blendshapes.
+pub fn ict_basis() -> Vec<PathBuf> {
+    vec![assets().join("ict_face/ict_face_identity.glb"), assets().join("ict_face/ict_face_expressions.glb")]
+}
+
+/// [`register`] with the source's shape basis read from `basis` (glTF morph targets; none = no basis).
+pub fn register_with_basis(src: &Path, src_lm: &Path, tgt: &Path, tgt_lm: Option<&Path>, basis: &[PathBuf], mode: Mode) -> Registration {
     let source = io::read_mesh(src, &io::Limits::default()).unwrap();
     let sl = io::read_source_landmarks(src_lm).unwrap();
     let target = io::read_mesh(tgt, &io::Limits::default()).unwrap();
@@ -58,7 +68,13 @@ pub fn register(src: &Path, src_lm: &Path, tgt: &Path, tgt_lm: Option<&Path>, mo
             target_landmarks: tgt_lm.map(|p| p.display().to_string()),
         },
     };
-    pipeline::register(&input, &RegisterParams { mode, ..Default::default() }, None).unwrap()
+    let mut b = fr_core::basis::ShapeBasis::default();
+    for p in basis {
+        b.extend(io::read_shape_basis(p, source.positions.len(), &io::Limits::default()).unwrap());
+    }
+    let b = (!b.is_empty()).then_some(&b);
+    let params = RegisterParams { mode, ..Default::default() };
+    pipeline::register_with_basis(&input, b, &params, None).unwrap()
 }
 
 /// The (upper) median.

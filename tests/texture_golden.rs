@@ -8,10 +8,11 @@
 //! mean over R, G, B of |fr − gt| (0–255); **coverage** = texels fr marks covered / texels
 //! evaluated. The mean over *all* evaluated texels (uncovered ones with the colour fr's fill gave
 //! them) is printed too. Limits: with `gt_registered.obj` as the fitted model mean ≤ 5 and
-//! coverage ≥ 98 %; with fr's own automatic registration mean ≤ 8 and coverage ≥ 95 % — the
-//! latter is not met yet (the registration's tangential correspondence error, 0.3–0.8 % D median,
-//! gives means of 9–15 on this high-frequency checker texture), so that acceptance test is
-//! `#[ignore]`d and a regression guard at the measured level runs instead.
+//! coverage ≥ 98 %; with fr's own automatic registration mean ≤ 8 and coverage ≥ 95 %, met when
+//! the ICT face's shape basis is fitted first (`--src-basis`: identity modes + blendshapes; the
+//! cases are generated from this same model). Without a basis the registration's tangential
+//! sliding (correspondence median 0.27–0.76 % D) gives means of 9–15 on this high-frequency
+//! checker texture: a regression guard at that level runs too.
 
 // `!(x <= limit)` is deliberate: a NaN figure fails.
 #![allow(clippy::neg_cmp_op_on_partial_ord, clippy::too_many_arguments, clippy::needless_range_loop)]
@@ -100,20 +101,22 @@ fn texture_from_ground_truth_placement_meets_the_golden_figures() {
     assert!(failures.is_empty(), "{failures:#?}");
 }
 
-/// Registers every case automatically and checks the texture against `max_mean` / `min_coverage`.
-fn automatic(max_mean: f64, min_coverage: f64) {
+/// Registers every case automatically (with the source's shape basis `basis`, or none) and checks
+/// the texture against `max_mean` / `min_coverage`.
+fn automatic(basis: &[std::path::PathBuf], max_mean: f64, min_coverage: f64) {
     let (src, src_lm) = source();
     let mut failures = Vec::new();
     for Case { name, dir, .. } in cases() {
-        let fitted = register(&src, &src_lm, &dir.join("target.obj"), None, Mode::Refined).fitted;
+        let fitted = fr_tests::register_with_basis(&src, &src_lm, &dir.join("target.obj"), None, basis, Mode::Refined).fitted;
         let m = measure(&dir, &fitted);
         let gt = io::read_mesh_default(dir.join("gt_registered.obj")).unwrap();
         let d = io::read_mesh_default(dir.join("target.obj")).unwrap().bounds().diagonal();
         let mut e: Vec<f64> = gt.positions.iter().zip(&fitted.positions).map(|(a, b)| a.distance(*b) / d).collect();
         e.sort_by(f64::total_cmp);
         eprintln!(
-            "{name:32} automatic registration: mean error {:.2} (all evaluated texels {:.2}), coverage {:.2} % of {} texels; \
+            "{name:32} automatic registration ({} basis files): mean error {:.2} (all evaluated texels {:.2}), coverage {:.2} % of {} texels; \
              registration correspondence median {:.3} % D, p90 {:.3} % D",
+            basis.len(),
             m.mean_covered,
             m.mean,
             100.0 * m.coverage,
@@ -131,18 +134,19 @@ fn automatic(max_mean: f64, min_coverage: f64) {
     assert!(failures.is_empty(), "{failures:#?}");
 }
 
-/// The issue's acceptance figures for fr's own registration (mean ≤ 8, coverage ≥ 95 %): not met
-/// yet, see the module docs. Run with `--ignored`.
+/// The issue's acceptance figures for fr's own automatic registration (mean ≤ 8, coverage ≥ 95 %),
+/// with the ICT face's shape basis fitted first (`fr register --src-basis`). The cases are made
+/// from this same model, so the basis can represent them exactly; the figures are 4.8–7.8.
 #[test]
-#[ignore = "needs a registration with less tangential sliding (measured means 9-15)"]
 fn texture_from_automatic_registration_meets_the_golden_figures() {
-    automatic(8.0, 0.95);
+    automatic(&fr_tests::ict_basis(), 8.0, 0.95);
 }
 
-/// Regression guard at the measured level (means 9.0–15.2, coverage 97.6–100 %).
+/// Without a basis the registration's tangential sliding (correspondence median 0.27–0.76 % D)
+/// gives means of 9.0–15.2 on this high-frequency texture: a regression guard at that level.
 #[test]
-fn texture_from_automatic_registration_regression_guard() {
-    automatic(16.0, 0.95);
+fn texture_from_automatic_registration_without_basis_regression_guard() {
+    automatic(&[], 16.0, 0.95);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -315,6 +319,67 @@ fn ict_onto_lee_perry_smith_textured_render() {
             if s.states[y * w + x] == TexelState::Empty {
                 assert!(!(layout(x - 1, y) || layout(x + 1, y) || layout(x, y - 1) || layout(x, y + 1)), "unpadded texel at ({x}, {y})");
             }
+        }
+    }
+}
+
+/// Diagnostics (run with `--ignored --nocapture`): texture error and correspondence error of the
+/// automatic fit, the fit with the true target landmarks given, and the seed (landmark TPS).
+#[test]
+#[ignore = "diagnostic printout, no assertion"]
+fn texture_error_by_placement() {
+    let (src, src_lm) = source();
+    let only = std::env::var("FR_DIAG_CASES").unwrap_or_default();
+    for Case { name, dir, .. } in cases() {
+        if !name.contains(only.as_str()) {
+            continue;
+        }
+        let gt = io::read_mesh_default(dir.join("gt_registered.obj")).unwrap();
+        let d = io::read_mesh_default(dir.join("target.obj")).unwrap().bounds().diagonal();
+        let lm = dir.join("target_landmarks.json");
+        let none: Vec<std::path::PathBuf> = Vec::new();
+        let basis = fr_tests::ict_basis();
+        for (label, tgt_lm, b, mode) in
+            [("auto", None, &none, Mode::Refined), ("auto basis", None, &basis, Mode::Refined), ("lm+basis", Some(lm.as_path()), &basis, Mode::Refined)]
+                .into_iter()
+                .filter(|x| std::env::var("FR_DIAG_ONLY").map_or(true, |o| x.0 == o))
+        {
+            let r = fr_tests::register_with_basis(&src, &src_lm, &dir.join("target.obj"), tgt_lm, b, mode);
+            let m = measure(&dir, &r.fitted);
+            let mut e: Vec<f64> = gt.positions.iter().zip(&r.fitted.positions).map(|(a, b)| a.distance(*b) / d).collect();
+            e.sort_by(f64::total_cmp);
+            eprintln!(
+                "    alignment: {:?} score {:.4} runner-up {:.4}, scale {:.4}",
+                r.report.alignment.method, r.report.alignment.score, r.report.alignment.runner_up_score, r.report.alignment.target_from_source.scale
+            );
+            if let Some(f) = &r.report.basis_fit {
+                let source = io::read_mesh_default(&src).unwrap();
+                let mut bb = fr_core::basis::ShapeBasis::default();
+                for p in b {
+                    bb.extend(io::read_shape_basis(p, source.positions.len(), &io::Limits::default()).unwrap());
+                }
+                let shape = bb.apply(&source.positions, &f.coefficients);
+                let mut e: Vec<f64> = gt.positions.iter().zip(&shape).map(|(a, p)| a.distance(f.target_from_source.apply(*p)) / d).collect();
+                e.sort_by(f64::total_cmp);
+                eprintln!(
+                    "    basis fit: {} its {:?}, rmse {:.4} -> {:.4}, accepted {}/{}, basis-only corr median {:.3} p90 {:.3} % D",
+                    f.iterations,
+                    f.stop,
+                    f.rmse_abs[0],
+                    f.rmse_abs[1],
+                    f.accepted,
+                    f.samples,
+                    100.0 * e[e.len() / 2],
+                    100.0 * e[e.len() * 9 / 10]
+                );
+            }
+            eprintln!(
+                "{name:32} {label:10} mean {:.2} cov {:.1} % corr median {:.3} p90 {:.3} % D",
+                m.mean_covered,
+                100.0 * m.coverage,
+                100.0 * e[e.len() / 2],
+                100.0 * e[e.len() * 9 / 10]
+            );
         }
     }
 }

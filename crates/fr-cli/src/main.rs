@@ -205,6 +205,7 @@ fn demo(d: &DemoArgs, started: Instant) -> Result<()> {
         tgt: a("lee_perry_smith/lee_perry_smith.obj")?,
         src_landmarks: a("ict_face/landmarks.json")?,
         tgt_landmarks: None,
+        src_basis: Vec::new(),
         mode: d.mode,
         out: d.out.clone(),
         config: None,

@@ -40,6 +40,13 @@ pub struct RegisterArgs {
     /// landmark are found automatically; landmarks missing from the file are searched.
     #[arg(long, value_name = "TGT_LM.json")]
     pub tgt_landmarks: Option<PathBuf>,
+    /// The source's linear shape basis: a glTF/GLB whose morph targets are on the source's
+    /// vertices (identity modes, expression blendshapes); repeat to combine files. In refined
+    /// mode the basis is fitted to the scan before the landmark TPS, which keeps the fit from
+    /// sliding over the surface (the bundled ICT face has `ict_face_identity.glb` and
+    /// `ict_face_expressions.glb`). The coefficients are in report.json.
+    #[arg(long, value_name = "BASIS.glb")]
+    pub src_basis: Vec<PathBuf>,
     /// seed: landmarks + TPS only (the document's method); refined: + dense refinement.
     #[arg(long, value_enum, default_value_t = ModeArg::Refined)]
     pub mode: ModeArg,
@@ -86,13 +93,14 @@ struct Inputs {
     tgt: String,
     src_landmarks: String,
     tgt_landmarks: Option<String>,
+    src_basis: Vec<String>,
 }
 
 /// Runs `fr register`.
 pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
     const OUTPUTS: [&str; 4] = ["registered.obj", "registered.glb", "landmarks_target.json", "report.json"];
     let mut inputs = vec![&args.src, &args.tgt, &args.src_landmarks];
-    inputs.extend(args.tgt_landmarks.iter().chain(&args.config));
+    inputs.extend(args.tgt_landmarks.iter().chain(&args.config).chain(&args.src_basis));
     if args.out.exists() && !args.out.is_dir() {
         return Err(usage(format!("--out {}: exists and is not a folder", args.out.display())));
     }
@@ -111,6 +119,10 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
     let source_landmarks = io::read_source_landmarks(&args.src_landmarks)?;
     let target = io::read_mesh(&args.tgt, &limits)?;
     let target_landmarks = args.tgt_landmarks.as_ref().map(io::read_target_landmarks).transpose()?;
+    let mut basis = fr_core::basis::ShapeBasis::default();
+    for p in &args.src_basis {
+        basis.extend(io::read_shape_basis(p, source.positions.len(), &limits)?);
+    }
     // With --texture the target's UVs and texture image are checked before any work is done.
     let texture_params = fr_core::texture::TextureParams {
         width: args.texture.texture_size,
@@ -173,7 +185,7 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
         }
     };
     let t_reg = Instant::now();
-    let reg = pipeline::register(&input, &params, Some(&progress));
+    let reg = pipeline::register_with_basis(&input, (!basis.is_empty()).then_some(&basis), &params, Some(&progress));
     if let Some(b) = &bar {
         b.finish_and_clear();
     }
@@ -208,6 +220,7 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
             tgt: args.tgt.display().to_string(),
             src_landmarks: args.src_landmarks.display().to_string(),
             tgt_landmarks: args.tgt_landmarks.as_ref().map(|p| p.display().to_string()),
+            src_basis: args.src_basis.iter().map(|p| p.display().to_string()).collect(),
         },
         outputs,
         total_seconds: started.elapsed().as_secs_f64(),

@@ -14,6 +14,7 @@
 //! | [`icp`] | point-to-point ICP with PCL's stopping criteria |
 //! | [`align`] | initial alignment, from landmarks or fully automatic |
 //! | [`landmarks`] | landmark sets and the regional-ICP landmark search |
+//! | [`basis`] | fitting the source's linear shape basis (identity modes, blendshapes) to the target |
 //! | [`tps`] | thin-plate spline φ(r) = r: fit by dense LU, warp, Jacobian |
 //! | [`refine`] | dense non-rigid refinement after the landmark TPS |
 //! | [`texture`] | texture transfer: per-vertex UV transfer and texture map synthesis |
@@ -28,6 +29,7 @@
 
 pub mod align;
 pub mod animation;
+pub mod basis;
 pub mod bvh;
 pub mod clean;
 pub mod error;
@@ -41,6 +43,8 @@ pub mod pipeline;
 pub mod refine;
 pub mod rigid;
 pub mod spatial;
+#[cfg(test)]
+mod testing;
 pub mod texture;
 pub mod tps;
 

@@ -11,6 +11,7 @@ use glam::DVec3;
 use serde::Serialize;
 
 use crate::align::{self, AlignParams, Alignment};
+use crate::basis::{self, BasisFit, BasisParams, ShapeBasis};
 use crate::bvh::Bvh;
 use crate::clean::{self, CleanParams, CleanReport};
 use crate::icp::{self, Cloud, IcpParams, IcpTarget};
@@ -52,6 +53,11 @@ pub struct RegisterParams {
     /// λ of the landmark TPS relative to the source diagonal. Default 0 (interpolating, as the
     /// document does).
     pub tps_regularization: f64,
+    /// Fit of the source's shape basis (refined mode, when a basis is given): see [`basis`].
+    pub basis: BasisParams,
+    /// After the basis fit, search the landmarks again from the fitted shape (true), or take
+    /// them where the fitted model puts their vertices, on the surface (false). Default false.
+    pub basis_landmark_search: bool,
     /// Dense refinement (refined mode).
     pub refine: RefineParams,
     /// Face-area gate of the fitting error, relative to the target diagonal. Default 0.02.
@@ -80,6 +86,8 @@ impl Default for RegisterParams {
             },
             landmark_search: LandmarkSearchParams::default(),
             tps_regularization: 0.0,
+            basis: BasisParams::default(),
+            basis_landmark_search: false,
             refine: RefineParams::default(),
             face_gate: 0.02,
             landmark_passes: 1,
@@ -238,6 +246,8 @@ pub struct RegisterReport {
     pub landmark_summary: LandmarkSummary,
     /// Every landmark's match, residual and confidence.
     pub landmarks: Vec<LandmarkMatch>,
+    /// The shape-basis fit of the last pass (`None` without a basis or in seed mode).
+    pub basis_fit: Option<BasisFit>,
     /// Surface error after the landmark TPS (the seed result), relative to D.
     pub seed_surface_error: ErrorStats,
     /// Refinement stages (empty in seed mode).
@@ -295,15 +305,27 @@ impl Clock<'_> {
 
 /// Registers the source onto the target.
 pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option<Progress>) -> Result<Registration> {
+    register_with_basis(input, None, params, progress)
+}
+
+/// [`register`], with a linear shape basis of the source (identity modes, expression
+/// blendshapes) fitted to the target before the landmark TPS in refined mode: the TPS and the
+/// refinement then start from the source's rest shape plus the fitted basis combination.
+pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, params: &RegisterParams, progress: Option<Progress>) -> Result<Registration> {
     let names = &input.names;
+    if let Some(b) = basis {
+        b.validate(input.source.positions.len(), "shape basis")?;
+    }
     input.source.validate(&names.source)?;
     input.target.validate(&names.target)?;
     landmarks::validate_source(input.source_landmarks, input.source, &names.source_landmarks)?;
     if input.source_landmarks.len() < 4 {
         return Err(Error::landmarks(&names.source_landmarks, format!("the TPS needs at least 4 landmarks, got {}", input.source_landmarks.len())));
     }
-    let src_lm_pts: Vec<DVec3> = input.source_landmarks.iter().map(|l| input.source.positions[l.vertex as usize]).collect();
-    crate::tps::check_control_points(&src_lm_pts, &names.source_landmarks)?;
+    crate::tps::check_control_points(
+        &input.source_landmarks.iter().map(|l| input.source.positions[l.vertex as usize]).collect::<Vec<_>>(),
+        &names.source_landmarks,
+    )?;
     let given: HashMap<&str, &TargetLandmark> = match input.target_landmarks {
         Some(t) => {
             let what = names.target_landmarks.clone().unwrap_or_else(|| "target landmarks".into());
@@ -372,6 +394,10 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
     let mut target_from_source = alignment.target_from_source;
     let mut pass_reports = Vec::new();
     let mut state = None;
+    let basis = basis.filter(|b| !b.is_empty());
+    if basis.is_some() && params.mode == Mode::Seed {
+        skipped.push(Skipped { stage: "basis_fit".into(), reason: "mode seed: landmarks + TPS only".into() });
+    }
     for pass in 0..passes {
         let aligned: Vec<DVec3> = source.positions.iter().map(|&p| target_from_source.apply(p)).collect();
         clock.start("landmarks");
@@ -384,13 +410,55 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
         } else {
             landmarks::search(source, &aligned, &to_search, &tree, &target_normals, &border, &bvh, &params.landmark_search)?
         };
-        let matches = merge_matches(input.source_landmarks, &given, found, &aligned, &bvh)?;
+        let mut matches = merge_matches(input.source_landmarks, &given, found, &aligned, &bvh)?;
         clock.stop("landmarks");
 
+        // The rest shape the TPS starts from: the source, or the source plus its fitted basis.
+        let rt = RefineTarget { mesh: target, bvh: &bvh, face_normals: &face_normals, border: &border };
+        let (rest, basis_fit) = match basis {
+            Some(b) if params.mode == Mode::Refined => {
+                clock.start("basis_fit");
+                let lm_pairs: Vec<(u32, DVec3)> = matches.iter().filter(|m| m.given).map(|m| (m.vertex, m.target.point())).collect();
+                let fit = basis::fit_basis(source, b, &lm_pairs, target_from_source, &rt, &params.basis)?;
+                let rest = source.with_positions(b.apply(&source.positions, &fit.coefficients));
+                clock.stop("basis_fit");
+                if !params.basis_landmark_search {
+                    // Searched landmarks move to where the fitted model puts their vertices,
+                    // on the surface; given ones stay.
+                    for m in matches.iter_mut().filter(|m| !m.given) {
+                        let p = fit.target_from_source.apply(rest.positions[m.vertex as usize]);
+                        if let Some(h) = bvh.closest_point(p, f64::INFINITY) {
+                            m.moved_abs = h.point.distance(m.target.point());
+                            m.residual_abs = h.distance;
+                            m.target = TargetLandmark {
+                                name: m.name.clone(),
+                                position: h.point.to_array(),
+                                triangle: Some(h.triangle),
+                                barycentric: Some(h.barycentric.to_array()),
+                            };
+                        }
+                    }
+                } else {
+                    let to_search: Vec<SourceLandmark> = input.source_landmarks.iter().filter(|l| !given.contains_key(l.name.as_str())).cloned().collect();
+                    if !to_search.is_empty() {
+                        clock.start("landmarks");
+                        let aligned: Vec<DVec3> = rest.positions.iter().map(|&p| fit.target_from_source.apply(p)).collect();
+                        let found = landmarks::search(&rest, &aligned, &to_search, &tree, &target_normals, &border, &bvh, &params.landmark_search)?;
+                        matches = merge_matches(input.source_landmarks, &given, found, &aligned, &bvh)?;
+                        clock.stop("landmarks");
+                    }
+                }
+                (std::borrow::Cow::Owned(rest), Some(fit))
+            }
+            _ => (std::borrow::Cow::Borrowed(source), None),
+        };
+        let rest: &Mesh = &rest;
+
         clock.start("tps");
+        let src_lm_pts: Vec<DVec3> = matches.iter().map(|m| rest.positions[m.vertex as usize]).collect();
         let lm_dst: Vec<DVec3> = matches.iter().map(|m| m.target.point()).collect();
         let landmark_tps = Tps::fit(&src_lm_pts, &lm_dst, params.tps_regularization * source.bounds().diagonal())?;
-        let seed_positions = landmark_tps.warp(&source.positions);
+        let seed_positions = landmark_tps.warp(&rest.positions);
         clock.stop("tps");
         let seed_err = metrics::surface_error(&seed_positions, &bvh, &target.triangles, &border, params.face_gate, diag);
 
@@ -402,8 +470,7 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
             Mode::Refined => {
                 clock.start("refine");
                 let lm_pairs: Vec<(u32, DVec3)> = matches.iter().map(|m| (m.vertex, m.target.point())).collect();
-                let rt = RefineTarget { mesh: target, bvh: &bvh, face_normals: &face_normals, border: &border };
-                let r = refine::refine(source, &seed_positions, &lm_pairs, &rt, &params.refine)?;
+                let r = refine::refine(rest, &seed_positions, &lm_pairs, &rt, &params.refine)?;
                 clock.stop("refine");
                 let e = metrics::surface_error(&r.tps_positions, &bvh, &target.triangles, &border, params.face_gate, diag);
                 (r.positions, r.stages, Some(e.stats))
@@ -417,9 +484,9 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
                 target_from_source = t;
             }
         }
-        state = Some((matches, landmark_tps, seed_positions, seed_err, positions, refine_stages, tps_err));
+        state = Some((matches, landmark_tps, seed_positions, seed_err, positions, refine_stages, tps_err, basis_fit));
     }
-    let Some((mut matches, landmark_tps, seed_positions, seed_err, positions, refine_stages, tps_err)) = state else {
+    let Some((mut matches, landmark_tps, seed_positions, seed_err, positions, refine_stages, tps_err, basis_fit)) = state else {
         return Err(Error::numerical("pipeline", "no pass ran"));
     };
     // The output landmarks: given ones as given; searched ones where their vertex ended, on the
@@ -467,6 +534,7 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
         final_target_from_source: target_from_source,
         landmark_summary,
         landmarks: matches.clone(),
+        basis_fit,
         seed_surface_error: seed_err.stats,
         refine_stages,
         refine_tps_surface_error: tps_err,

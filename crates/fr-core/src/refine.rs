@@ -114,14 +114,15 @@ pub struct RefineTarget<'a> {
     pub border: &'a [bool],
 }
 
-enum Pair {
-    Ok(DVec3, f64),
+pub(crate) enum Pair {
+    /// Closest point, distance, triangle.
+    Ok(DVec3, f64, u32),
     Far,
     Normal,
     Border,
 }
 
-fn pair(x: DVec3, n: DVec3, target: &RefineTarget, gate_abs: f64, cos_min: f64, reject_border: bool) -> Pair {
+pub(crate) fn pair(x: DVec3, n: DVec3, target: &RefineTarget, gate_abs: f64, cos_min: f64, reject_border: bool) -> Pair {
     let Some(h) = target.bvh.closest_point(x, gate_abs) else { return Pair::Far };
     if n.dot(target.face_normals[h.triangle as usize]) < cos_min {
         return Pair::Normal;
@@ -129,7 +130,7 @@ fn pair(x: DVec3, n: DVec3, target: &RefineTarget, gate_abs: f64, cos_min: f64, 
     if reject_border && target.mesh.triangles[h.triangle as usize].iter().any(|&v| target.border[v as usize]) {
         return Pair::Border;
     }
-    Pair::Ok(h.point, h.distance)
+    Pair::Ok(h.point, h.distance, h.triangle)
 }
 
 fn tally(kind: &'static str, regularization: Option<f64>, pairs: &[Pair]) -> RefineStage {
@@ -147,7 +148,7 @@ fn tally(kind: &'static str, regularization: Option<f64>, pairs: &[Pair]) -> Ref
     let mut sq = 0.0;
     for p in pairs {
         match p {
-            Pair::Ok(_, d) => {
+            Pair::Ok(_, d, _) => {
                 s.accepted += 1;
                 sq += d * d;
             }
@@ -210,7 +211,7 @@ pub fn refine(source: &Mesh, fitted: &[DVec3], landmarks: &[(u32, DVec3)], targe
             dst.push(q);
         }
         for (&c, p) in controls.iter().zip(&pairs) {
-            if let Pair::Ok(q, _) = p {
+            if let Pair::Ok(q, ..) = p {
                 src.push(source.positions[c as usize]);
                 dst.push(*q);
             }
@@ -229,7 +230,7 @@ pub fn refine(source: &Mesh, fitted: &[DVec3], landmarks: &[(u32, DVec3)], targe
             x.par_iter().zip(&normals).map(|(&p, &n)| pair(p, n, target, params.projection_max_distance * diag, cos_min, params.reject_border)).collect();
         stages.push(tally("projection", None, &pairs));
         let mut valid: Vec<bool> = pairs.iter().map(|p| matches!(p, Pair::Ok(..))).collect();
-        let mut off: Vec<DVec3> = pairs.iter().zip(&x).map(|(p, &xi)| if let Pair::Ok(q, _) = p { *q - xi } else { DVec3::ZERO }).collect();
+        let mut off: Vec<DVec3> = pairs.iter().zip(&x).map(|(p, &xi)| if let Pair::Ok(q, ..) = p { *q - xi } else { DVec3::ZERO }).collect();
         if !last {
             for _ in 0..params.smoothing_iterations {
                 let (next, next_valid): (Vec<DVec3>, Vec<bool>) = (0..x.len())

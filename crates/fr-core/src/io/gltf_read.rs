@@ -61,6 +61,17 @@ pub fn read_glb_morph_targets(path: impl AsRef<Path>, limits: &Limits) -> Result
     Ok(MorphSet { names, deltas, animation })
 }
 
+/// Reads a source's linear shape basis (identity modes or expression blendshapes) from the
+/// morph targets of a glTF / GLB file whose welded vertices are the source's, in order: one mode
+/// per morph target, deltas in the file's units (checked against `vertices`).
+pub fn read_shape_basis(path: impl AsRef<Path>, vertices: usize, limits: &Limits) -> Result<crate::basis::ShapeBasis> {
+    let path = path.as_ref();
+    let set = read_glb_morph_targets(path, limits)?;
+    let basis = crate::basis::ShapeBasis { names: set.names, deltas: set.deltas };
+    basis.validate(vertices, &display(path))?;
+    Ok(basis)
+}
+
 /// [`read_glb_morph_targets`] with [`Limits::default`].
 pub fn read_glb_morph_targets_default(path: impl AsRef<Path>) -> Result<MorphSet> {
     read_glb_morph_targets(path, &Limits::default())

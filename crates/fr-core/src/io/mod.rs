@@ -50,7 +50,7 @@ pub use animation::{
     Marker, MarkerTrajectories, RegionFile, RegionSpec, check_markers, check_region_file, read_marker_csv, read_markers, read_obj_frames, read_regions,
     read_texture_png, write_marker_csv, write_markers, write_regions,
 };
-pub use gltf_read::{MorphAnimation, MorphSet, read_glb_morph_targets, read_glb_morph_targets_default};
+pub use gltf_read::{MorphAnimation, MorphSet, read_glb_morph_targets, read_glb_morph_targets_default, read_shape_basis};
 pub use gltf_write::{GlbOptions, write_glb};
 pub use landmarks::{read_source_landmarks, read_target_landmarks, write_source_landmarks, write_target_landmarks};
 pub use obj::{ObjMaterial, write_mtl, write_obj};

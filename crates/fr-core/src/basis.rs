@@ -1,0 +1,348 @@
+//! Fitting a linear shape basis of the source (identity modes, expression blendshapes) to the
+//! target, before the landmark TPS, so the fitted face starts from the source model's own idea
+//! of a face like the scan instead of sliding over it.
+//!
+//! With rest positions Pᵢ, basis deltas Bₖᵢ and a similarity S = target_from_source, the model
+//! is mᵢ(c, S) = S(Pᵢ + Σₖ cₖ Bₖᵢ). Alternating closest-point correspondences qᵢ (normal nᵢ) on
+//! the target — gated by distance, normal agreement and the target's border, as the refinement
+//! gates them — with one Gauss–Newton step of
+//!
+//! ```text
+//! min_{S, c}  Σᵢ (nᵢ·(mᵢ − qᵢ))²  +  w_p Σᵢ ‖mᵢ − qᵢ‖²  +  w_L Σₗ ‖mₗ − Lₗ‖²  +  μ ‖c‖²
+//! ```
+//!
+//! over a farthest-point sample i of the source and the landmark matches l (point-to-plane
+//! converges in a few steps where point-to-point crawls along the surface; the small
+//! point-to-point weight w_p keeps the tangential directions determined). The step is solved
+//! jointly for δc and a small similarity δS = (1 + σ) I + [ω]× , τ applied before S, in the
+//! source frame about the samples' centroid; μ = `regularization` · tr(A_cᵀWA_c) / K, so the
+//! regulariser is dimensionless and one default serves any basis and any unit.
+
+use glam::DVec3;
+use nalgebra::{DMatrix, DVector};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::refine::{Pair, RefineTarget, pair};
+use crate::rigid::Similarity;
+use crate::spatial::farthest_point_sample;
+use crate::{Error, Mesh, Result};
+
+/// A linear shape basis on the source's vertices: `deltas[mode][vertex]`, source units.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ShapeBasis {
+    /// One name per mode.
+    pub names: Vec<String>,
+    /// Per-vertex displacement of each mode at coefficient 1.
+    pub deltas: Vec<Vec<DVec3>>,
+}
+
+impl ShapeBasis {
+    /// Appends another basis' modes.
+    pub fn extend(&mut self, other: ShapeBasis) {
+        self.names.extend(other.names);
+        self.deltas.extend(other.deltas);
+    }
+
+    /// Number of modes.
+    pub fn len(&self) -> usize {
+        self.deltas.len()
+    }
+
+    /// No modes?
+    pub fn is_empty(&self) -> bool {
+        self.deltas.is_empty()
+    }
+
+    /// Checks the basis fits a source of `vertices` vertices: one finite delta per vertex per mode.
+    pub fn validate(&self, vertices: usize, what: &str) -> Result<()> {
+        if self.names.len() != self.deltas.len() {
+            return Err(Error::input(what, format!("{} mode names for {} modes", self.names.len(), self.deltas.len())));
+        }
+        for (name, d) in self.names.iter().zip(&self.deltas) {
+            if d.len() != vertices {
+                return Err(Error::input(what, format!("mode {name:?} has {} vertices, the source has {vertices}", d.len())));
+            }
+            if let Some(i) = d.iter().position(|v| !v.is_finite()) {
+                return Err(Error::input(what, format!("mode {name:?} has a non-finite delta at vertex {i}")));
+            }
+        }
+        Ok(())
+    }
+
+    /// `rest + Σₖ cₖ Bₖ`.
+    pub fn apply(&self, rest: &[DVec3], coefficients: &[f64]) -> Vec<DVec3> {
+        rest.par_iter().enumerate().map(|(i, &p)| self.deltas.iter().zip(coefficients).fold(p, |acc, (d, &c)| acc + c * d[i])).collect()
+    }
+}
+
+/// Shape-basis fit parameters.
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BasisParams {
+    /// Source vertices sampled (farthest-point) for the correspondences. Default 1500.
+    pub samples: usize,
+    /// Gauss–Newton steps (each with new correspondences). Default 80.
+    pub max_iterations: usize,
+    /// Stop when the correspondence RMSE changes by less than this fraction. Default 1e-3.
+    pub rmse_epsilon: f64,
+    /// Dimensionless Tikhonov weight μ / (tr(A_cᵀWA_c) / K) on the coefficients at the end.
+    /// Default 1e-3.
+    pub regularization: f64,
+    /// The weight of the first step: the fit starts stiff (few, large-scale modes move) and
+    /// relaxes by `regularization_decay` per step down to `regularization`, which keeps it out of
+    /// local minima where fine modes fit the wrong place. Default 1.
+    pub initial_regularization: f64,
+    /// Factor per step. Default 0.7.
+    pub regularization_decay: f64,
+    /// Weight of each landmark match, in samples. Default 2. (The pipeline passes only the
+    /// user's given landmarks: searched ones are less accurate than this fit.)
+    pub landmark_weight: f64,
+    /// Weight of the point-to-point term of the samples beside their point-to-plane one.
+    /// Default 0 (on the bundled cases 0.01 gave the same fits at 4× the cost).
+    pub point_weight: f64,
+    /// Correspondence gate relative to the target diagonal. Default 0.05.
+    pub max_distance: f64,
+    /// Pairs whose normals differ by more than this are rejected (radians). Default 35°
+    /// (tighter than the refinement's 60°: wrong pairs across a lip or a nostril make the fit
+    /// cycle).
+    pub max_normal_angle: f64,
+    /// Reject correspondences on triangles touching the target's border. Default true.
+    pub reject_border: bool,
+}
+
+impl Default for BasisParams {
+    fn default() -> Self {
+        BasisParams {
+            samples: 1500,
+            max_iterations: 80,
+            rmse_epsilon: 1e-3,
+            regularization: 1e-3,
+            initial_regularization: 1.0,
+            regularization_decay: 0.7,
+            landmark_weight: 2.0,
+            point_weight: 0.0,
+            max_distance: 0.05,
+            max_normal_angle: 35f64.to_radians(),
+            reject_border: true,
+        }
+    }
+}
+
+/// How a basis fit ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BasisStop {
+    /// The RMSE stopped changing.
+    Converged,
+    /// `max_iterations` ran.
+    MaxIterations,
+}
+
+/// The result of a basis fit.
+#[derive(Debug, Clone, Serialize)]
+pub struct BasisFit {
+    /// Mode names, as given.
+    pub names: Vec<String>,
+    /// One coefficient per mode.
+    pub coefficients: Vec<f64>,
+    /// The similarity fitted with them.
+    pub target_from_source: Similarity,
+    /// Iterations run.
+    pub iterations: usize,
+    /// Why it stopped.
+    pub stop: BasisStop,
+    /// Accepted sample correspondences in the last iteration.
+    pub accepted: usize,
+    /// Samples tried.
+    pub samples: usize,
+    /// Correspondence RMSE (target units) before the first and after the last iteration.
+    pub rmse_abs: [f64; 2],
+}
+
+/// Fits `basis` (on `source`'s vertices) and a similarity to the target, starting from `init`;
+/// `landmarks` are `(source vertex, target position)` matches kept in every iteration.
+pub fn fit_basis(
+    source: &Mesh,
+    basis: &ShapeBasis,
+    landmarks: &[(u32, DVec3)],
+    init: Similarity,
+    target: &RefineTarget,
+    params: &BasisParams,
+) -> Result<BasisFit> {
+    basis.validate(source.positions.len(), "shape basis")?;
+    let k = basis.len();
+    let diag = target.mesh.bounds().diagonal();
+    let gate = params.max_distance * diag;
+    let cos_min = params.max_normal_angle.cos();
+    let samples = farthest_point_sample(&source.positions, params.samples);
+    let n_s = samples.len();
+
+    let cen = samples.iter().map(|&v| source.positions[v as usize]).sum::<DVec3>() / n_s.max(1) as f64;
+    let mut c = vec![0.0; k];
+    let mut s = init;
+    let mut rmse = [f64::NAN; 2];
+    let mut stop = BasisStop::MaxIterations;
+    let mut iterations = 0;
+    let mut accepted = 0;
+    let mut prev = f64::INFINITY;
+    let unknowns = k + 7;
+    for it in 0..params.max_iterations.max(1) {
+        let shape = basis.apply(&source.positions, &c);
+        let model: Vec<DVec3> = shape.iter().map(|&p| s.apply(p)).collect();
+        let normals = source.vertex_normals_at(&model);
+        let pairs: Vec<Pair> = samples.par_iter().map(|&v| pair(model[v as usize], normals[v as usize], target, gate, cos_min, params.reject_border)).collect();
+        let inv = s.inverse();
+        // (vertex, target point in the source frame, its normal in the source frame or zero for
+        // a landmark, point-to-point weight)
+        let mut used: Vec<(u32, DVec3, DVec3, f64)> = Vec::with_capacity(n_s + landmarks.len());
+        let mut sq = 0.0;
+        for (&v, p) in samples.iter().zip(&pairs) {
+            if let Pair::Ok(q, d, t) = p {
+                used.push((v, inv.apply(*q), inv.rotate(target.face_normals[*t as usize]), params.point_weight));
+                sq += d * d;
+            }
+        }
+        accepted = used.len();
+        let r = if accepted > 0 { (sq / accepted as f64).sqrt() } else { f64::INFINITY };
+        if it == 0 {
+            rmse[0] = r;
+        }
+        rmse[1] = r;
+        iterations = it + 1;
+        if accepted < k.max(8) {
+            return Err(Error::numerical("shape basis fit", format!("only {accepted} of {n_s} samples found the target surface")));
+        }
+        let relaxed = params.initial_regularization * params.regularization_decay.powi(it as i32) <= params.regularization;
+        if relaxed && (prev - r).abs() <= params.rmse_epsilon * r {
+            stop = BasisStop::Converged;
+            break;
+        }
+        prev = r;
+        used.extend(landmarks.iter().map(|&(v, q)| (v, inv.apply(q), DVec3::ZERO, params.landmark_weight)));
+
+        // Rows: n·(…) for samples, then 3 point-to-point rows per pair, all in the source frame.
+        // Unknowns [δc (k), ω (3), τ (3), σ]; the linearised model of vertex v is
+        // x + B δc + ω × (x − cen) + τ + σ (x − cen).
+        let row = |v: u32, x: DVec3, dir: DVec3, out: &mut Vec<f64>| {
+            for d in &basis.deltas {
+                out.push(dir.dot(d[v as usize]));
+            }
+            let xc = x - cen;
+            out.extend_from_slice(&xc.cross(dir).to_array()); // dir·(ω × xc) = ω·(xc × dir)
+            out.extend_from_slice(&dir.to_array());
+            out.push(dir.dot(xc));
+        };
+        let mut a: Vec<f64> = Vec::with_capacity(4 * used.len() * unknowns);
+        let mut b: Vec<f64> = Vec::with_capacity(4 * used.len());
+        for &(v, q, n, w) in &used {
+            let x = shape[v as usize];
+            if n != DVec3::ZERO {
+                row(v, x, n, &mut a);
+                b.push(n.dot(q - x));
+            }
+            if w <= 0.0 {
+                continue;
+            }
+            let sw = w.sqrt();
+            for axis in [DVec3::X, DVec3::Y, DVec3::Z] {
+                row(v, x, sw * axis, &mut a);
+                b.push(sw * axis.dot(q - x));
+            }
+        }
+        let rows = b.len();
+        let a = DMatrix::from_row_slice(rows, unknowns, &a);
+        let b = DVector::from_vec(b);
+        // Aᵀ as a matrix of its own, so the product goes through the blocked GEMM.
+        let at = a.transpose();
+        let mut n = &at * &a;
+        let mut rhs = &at * &b;
+        let trace_c: f64 = (0..k).map(|j| n[(j, j)]).sum();
+        let reg = (params.initial_regularization * params.regularization_decay.powi(it as i32)).max(params.regularization);
+        let mu = reg * trace_c / k.max(1) as f64;
+        for j in 0..k {
+            n[(j, j)] += mu;
+            rhs[j] -= mu * c[j];
+        }
+        let Some(chol) = n.cholesky() else {
+            return Err(Error::numerical("shape basis fit", "the normal equations are not positive definite (too few correspondences?)"));
+        };
+        let step = chol.solve(&rhs);
+        if step.iter().any(|x| !x.is_finite()) {
+            return Err(Error::numerical("shape basis fit", "non-finite step"));
+        }
+        for j in 0..k {
+            c[j] += step[j];
+        }
+        let omega = DVec3::new(step[k], step[k + 1], step[k + 2]);
+        let tau = DVec3::new(step[k + 3], step[k + 4], step[k + 5]);
+        let sigma = step[k + 6];
+        let rot = if omega.length() > 0.0 { glam::DMat3::from_axis_angle(omega.normalize(), omega.length()) } else { glam::DMat3::IDENTITY };
+        let scale = (1.0 + sigma).max(0.5);
+        // δS(x) = cen + scale·rot·(x − cen) + τ
+        let delta = Similarity { rotation: rot, scale, translation: cen + tau - scale * (rot * cen) };
+        s = s.then_after(&delta);
+    }
+    Ok(BasisFit { names: basis.names.clone(), coefficients: c, target_from_source: s, iterations, stop, accepted, samples: n_s, rmse_abs: rmse })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bvh::Bvh;
+    use glam::DMat3;
+
+    /// A sphere with three smooth modes: a stretch along x, a bump at the north pole, a twist.
+    fn setup() -> (Mesh, ShapeBasis) {
+        let (p, t) = crate::testing::icosphere(4);
+        let mesh = Mesh::new(p, t);
+        let north = DVec3::Z;
+        let deltas = vec![
+            mesh.positions.iter().map(|p| DVec3::new(0.2 * p.x, 0.0, 0.0)).collect(),
+            mesh.positions.iter().map(|p| 0.3 * (-(p.distance_squared(north)) / 0.3).exp() * *p).collect(),
+            mesh.positions.iter().map(|p| 0.2 * DVec3::new(-p.y * p.z, p.x * p.z, 0.0)).collect(),
+        ];
+        (mesh, ShapeBasis { names: vec!["stretch".into(), "bump".into(), "twist".into()], deltas })
+    }
+
+    #[test]
+    fn recovers_the_coefficients_and_the_similarity_of_an_exact_target() {
+        let (source, basis) = setup();
+        let truth = [0.7, -0.5, 0.4];
+        let s_true = Similarity { rotation: DMat3::from_axis_angle(DVec3::new(1.0, 2.0, 3.0).normalize(), 0.15), scale: 1.7, translation: DVec3::new(0.3, -0.2, 0.5) };
+        let target_mesh = source.with_positions(basis.apply(&source.positions, &truth).into_iter().map(|p| s_true.apply(p)).collect());
+        let bvh = Bvh::from_mesh(&target_mesh);
+        let face_normals = target_mesh.face_normals();
+        let border = target_mesh.border_vertices();
+        let rt = RefineTarget { mesh: &target_mesh, bvh: &bvh, face_normals: &face_normals, border: &border };
+        // Start a little off: 0.05 rad, 3 % scale, a shift.
+        let init = Similarity {
+            rotation: DMat3::from_axis_angle(DVec3::new(-2.0, 1.0, 0.5).normalize(), 0.05) * s_true.rotation,
+            scale: 1.03 * s_true.scale,
+            translation: s_true.translation + DVec3::new(0.02, -0.03, 0.01),
+        };
+        let params = BasisParams { samples: 600, max_iterations: 200, rmse_epsilon: 1e-6, regularization: 1e-9, ..Default::default() };
+        let fit = fit_basis(&source, &basis, &[], init, &rt, &params).unwrap();
+        // The pairs are closest points on the faceted target, so the fit reaches the answer only
+        // in the limit; 2e-3 is 1 % of the smallest mode's displacement at coefficient 1.
+        for (c, t) in fit.coefficients.iter().zip(truth) {
+            assert!((c - t).abs() < 2e-3, "coefficients {:?} vs {truth:?} ({:?} after {} steps)", fit.coefficients, fit.stop, fit.iterations);
+        }
+        let fitted = basis.apply(&source.positions, &fit.coefficients);
+        let worst = fitted.iter().zip(&target_mesh.positions).map(|(p, q)| fit.target_from_source.apply(*p).distance(*q)).fold(0.0, f64::max);
+        assert!(worst < 2e-3 * target_mesh.bounds().diagonal(), "worst vertex {worst}");
+        assert!(fit.rmse_abs[1] < fit.rmse_abs[0]);
+    }
+
+    #[test]
+    fn bad_bases_are_errors() {
+        let (source, mut basis) = setup();
+        assert!(basis.validate(source.positions.len(), "b").is_ok());
+        basis.deltas[1][7].x = f64::NAN;
+        let e = basis.validate(source.positions.len(), "b").unwrap_err().to_string();
+        assert!(e.contains("non-finite") && e.contains("bump"), "{e}");
+        let (_, basis) = setup();
+        let e = basis.validate(source.positions.len() + 1, "b").unwrap_err().to_string();
+        assert!(e.contains("vertices"), "{e}");
+    }
+}
