@@ -80,7 +80,7 @@ pub struct LandmarkSearchParams {
     /// Regions with fewer source vertices than this stop shrinking. Default 30.
     pub min_region_vertices: usize,
     /// Larger regions are subsampled evenly (every k-th vertex in index order) to at most this
-    /// many points for the ICP. Default 1000.
+    /// many points for the ICP. Default 400 (on the bundled faces 1000 gave the same landmark errors at 2.4× the time).
     pub max_region_points: usize,
 }
 
@@ -97,7 +97,7 @@ impl Default for LandmarkSearchParams {
                 ..Default::default()
             },
             min_region_vertices: 30,
-            max_region_points: 1000,
+            max_region_points: 400,
         }
     }
 }

@@ -62,6 +62,9 @@ pub struct RegisterParams {
     pub refine: RefineParams,
     /// Face-area gate of the fitting error, relative to the target diagonal. Default 0.02.
     pub face_gate: f64,
+    /// Target vertices above which the alignment and landmark-search ICPs pair with an even
+    /// spatial subset of this many (dense scans). Default 60 000.
+    pub max_search_points: usize,
     /// Landmark → TPS → refinement passes in refined mode; each pass after the first restarts
     /// the landmark search from the similarity fitted to the previous pass's result (helps when
     /// the initial alignment is poor; on the bundled cases it is a wash). Default 1.
@@ -91,6 +94,7 @@ impl Default for RegisterParams {
             refine: RefineParams::default(),
             face_gate: 0.02,
             landmark_passes: 1,
+            max_search_points: 60_000,
         }
     }
 }
@@ -353,16 +357,35 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
     let diag = target.bounds().diagonal();
 
     clock.start("spatial_index");
-    let tree = PointTree::new(&target.positions);
     let target_normals = target.vertex_normals();
     let bvh = Bvh::from_mesh(target);
     let face_normals = target.face_normals();
     let border = target.border_vertices();
+    // The alignment's and the landmark search's ICPs pair with target *vertices*: on a dense
+    // scan a spatially even subset serves them as well and keeps their cost independent of the
+    // scan's density (surface queries always use the full mesh through the BVH).
+    let subset = (target.positions.len() > params.max_search_points).then(|| crate::spatial::voxel_subsample(&target.positions, params.max_search_points));
+    let pick = |v: &[DVec3]| -> Vec<DVec3> { subset.as_ref().map_or_else(|| v.to_vec(), |s| s.iter().map(|&i| v[i as usize]).collect()) };
+    let search_points = pick(&target.positions);
+    let search_normals = pick(&target_normals);
+    let search_border: Vec<bool> = subset.as_ref().map_or_else(|| border.clone(), |s| s.iter().map(|&i| border[i as usize]).collect());
+    let tree = PointTree::new(&search_points);
+    if let Some(s) = &subset {
+        skipped.push(Skipped {
+            stage: "search_points".into(),
+            reason: format!(
+                "the alignment and landmark ICPs used {} of the scan's {} vertices (an even spatial subset; max_search_points {})",
+                s.len(),
+                target.positions.len(),
+                params.max_search_points
+            ),
+        });
+    }
     clock.stop("spatial_index");
 
     clock.start("alignment");
     let alignment = if given.is_empty() {
-        align::automatic(source, &align::AlignTarget { mesh: target, tree: &tree, normals: &target_normals, border: &border }, &params.align)?
+        align::automatic(source, &align::AlignTarget { mesh: target, tree: &tree, normals: &search_normals, border: &search_border }, &params.align)?
     } else {
         let what = names.target_landmarks.clone().unwrap_or_default();
         let (s, d): (Vec<DVec3>, Vec<DVec3>) =
@@ -371,7 +394,7 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
         let src_normals = source.vertex_normals();
         let r = icp::icp(
             Cloud { points: &source.positions, normals: Some(&src_normals), border: Some(&source.border_vertices()) },
-            IcpTarget { tree: &tree, normals: Some(&target_normals), border: Some(&border) },
+            IcpTarget { tree: &tree, normals: Some(&search_normals), border: Some(&search_border) },
             init,
             &params.alignment_icp,
         )?;
@@ -408,7 +431,7 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
             }
             Vec::new()
         } else {
-            landmarks::search(source, &aligned, &to_search, &tree, &target_normals, &border, &bvh, &params.landmark_search)?
+            landmarks::search(source, &aligned, &to_search, &tree, &search_normals, &search_border, &bvh, &params.landmark_search)?
         };
         let mut matches = merge_matches(input.source_landmarks, &given, found, &aligned, &bvh)?;
         clock.stop("landmarks");
@@ -443,7 +466,7 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
                     if !to_search.is_empty() {
                         clock.start("landmarks");
                         let aligned: Vec<DVec3> = rest.positions.iter().map(|&p| fit.target_from_source.apply(p)).collect();
-                        let found = landmarks::search(&rest, &aligned, &to_search, &tree, &target_normals, &border, &bvh, &params.landmark_search)?;
+                        let found = landmarks::search(&rest, &aligned, &to_search, &tree, &search_normals, &search_border, &bvh, &params.landmark_search)?;
                         matches = merge_matches(input.source_landmarks, &given, found, &aligned, &bvh)?;
                         clock.stop("landmarks");
                     }

@@ -104,6 +104,22 @@ fn argmax(values: impl Iterator<Item = f64>) -> usize {
 #[cfg(test)]
 mod tests {
     #[test]
+    fn voxel_subsample_is_even_bounded_and_deterministic() {
+        // A 300 × 300 grid on a plane (90 000 points) cut to at most 5 000.
+        let pts: Vec<DVec3> = (0..90_000).map(|i| DVec3::new((i % 300) as f64, (i / 300) as f64, 0.0)).collect();
+        let s = voxel_subsample(&pts, 5000);
+        assert!(s.len() <= 5000 && s.len() >= 2500, "{} points", s.len());
+        assert_eq!(s, voxel_subsample(&pts, 5000));
+        assert!(s.windows(2).all(|w| w[0] < w[1]));
+        // Even: every grid point is within a cell diagonal of a kept one (cells here are about 6 wide).
+        let kept: Vec<DVec3> = s.iter().map(|&i| pts[i as usize]).collect();
+        let tree = PointTree::new(&kept);
+        let worst = pts.iter().map(|&p| tree.nearest(p).unwrap().1.sqrt()).fold(0.0, f64::max);
+        assert!(worst <= 6.0 * 2f64.sqrt(), "worst gap {worst}");
+        assert_eq!(voxel_subsample(&pts[..100], 5000).len(), 100);
+    }
+
+    #[test]
     fn farthest_point_sample_spreads_and_is_deterministic() {
         let pts: Vec<DVec3> = (0..100).map(|i| DVec3::new(i as f64, 0.0, 0.0)).collect();
         let s = farthest_point_sample(&pts, 3);
@@ -138,5 +154,35 @@ mod tests {
         assert!(qs.iter().zip(&batch).all(|(q, b)| tree.nearest(*q) == *b));
         let rev: Vec<u32> = (0..qs.len() as u32).rev().collect();
         assert_eq!(tree.nearest_in_order(&qs, &rev), batch);
+    }
+}
+
+/// An even spatial subset of about `max_points` of `points` (at most `max_points`): the first
+/// point (in index order) of every occupied cell of a cubic grid whose cell size is chosen so
+/// that the occupied cells number at most `max_points`. Deterministic; indices in increasing order.
+pub fn voxel_subsample(points: &[DVec3], max_points: usize) -> Vec<u32> {
+    if points.len() <= max_points {
+        return (0..points.len() as u32).collect();
+    }
+    let b = Aabb::from_points(points);
+    let diag = b.diagonal().max(f64::MIN_POSITIVE);
+    // Points on a surface: occupied cells grow like (extent / h)²; start there and correct.
+    let mut h = diag / (max_points.max(1) as f64).sqrt();
+    loop {
+        let mut seen = std::collections::HashSet::with_capacity(2 * max_points);
+        let mut keep = Vec::with_capacity(max_points);
+        for (i, p) in points.iter().enumerate() {
+            let c = ((*p - b.min) / h).floor();
+            if seen.insert((c.x as i64, c.y as i64, c.z as i64)) {
+                keep.push(i as u32);
+                if keep.len() > max_points {
+                    break;
+                }
+            }
+        }
+        if keep.len() <= max_points {
+            return keep;
+        }
+        h *= 1.15;
     }
 }
