@@ -285,3 +285,47 @@ fn a_binary_ply_scan_registers_like_the_same_obj() {
     let b = std::fs::read(d.join("from_obj/registered.obj")).unwrap();
     assert_eq!(a, b, "a PLY scan must register exactly like the same OBJ scan");
 }
+
+#[test]
+fn a_shape_basis_is_fitted_and_reported_and_a_wrong_one_refused() {
+    let d = scratch("basis");
+    let (src, lm) = ict();
+    let (identity, expressions) = (assets().join("ict_face/ict_face_identity.glb"), assets().join("ict_face/ict_face_expressions.glb"));
+    let out = d.join("out");
+    let o = fr(&[
+        "register",
+        "--src",
+        s(&src),
+        "--src-landmarks",
+        s(&lm),
+        "--tgt",
+        s(&small_target()),
+        "--src-basis",
+        s(&identity),
+        "--src-basis",
+        s(&expressions),
+        "--out",
+        s(&out),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let fit = &report["registration"]["basis_fit"];
+    assert_eq!(fit["coefficients"].as_array().unwrap().len(), 40 + 53, "{fit}");
+    assert_eq!(fit["names"][0], "identity_00");
+    assert!(fit["iterations"].as_u64().unwrap() >= 1 && fit["stop"].is_string());
+    let rmse = fit["rmse_abs"].as_array().unwrap();
+    assert!(rmse[1].as_f64().unwrap() < rmse[0].as_f64().unwrap(), "the fit must reduce the pair RMSE: {rmse:?}");
+    assert_eq!(report["inputs"]["src_basis"].as_array().unwrap().len(), 2);
+
+    // A basis for another mesh (the Lee scan has no morph targets; a case target has other
+    // vertices): exit 2, one line naming the file, nothing written.
+    let lee = assets().join("lee_perry_smith/lee_perry_smith.obj");
+    let bad_out = d.join("bad");
+    let o = fr(&["register", "--src", s(&src), "--src-landmarks", s(&lm), "--tgt", s(&small_target()), "--src-basis", s(&lee), "--out", s(&bad_out)]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(err.contains("lee_perry_smith.obj"), "{err}");
+    assert!(!bad_out.exists() || std::fs::read_dir(&bad_out).unwrap().next().is_none());
+}
