@@ -8,6 +8,7 @@ use eframe::egui_wgpu;
 use egui::{Color32, Key, KeyboardShortcut, Modifiers, PointerButton, Rect, Sense, pos2};
 
 use crate::camera::Camera;
+use crate::new_registration::{NewRegistration, RegisterJob};
 use crate::render::SceneRenderer;
 use crate::scene::{Layer, RefineOutcome, Scene, Shading};
 
@@ -52,6 +53,12 @@ pub struct ViewerApp {
     /// start given in it), until the first frame showing the scene has been submitted.
     first_frame_clock: Option<std::time::Instant>,
     printed_first_frame: bool,
+    /// The "New registration" panel (loose source / target / landmark files).
+    pub new_reg: NewRegistration,
+    /// A new registration running in a worker thread.
+    pub register_job: Option<RegisterJob>,
+    /// Files were assigned: unfold the "New registration" panel next frame.
+    reveal_new_reg: bool,
 }
 
 /// Pixels within which a click grabs a landmark marker.
@@ -79,6 +86,9 @@ impl ViewerApp {
             close_confirmed: false,
             auto_refine: true,
             printed_first_frame: false,
+            new_reg: NewRegistration::default(),
+            register_job: None,
+            reveal_new_reg: false,
             first_frame_clock: std::env::var_os("FR_VIEWER_TIME_TO_FIRST_FRAME").map(|_| crate::process_start()),
         };
         if let Some(d) = dir {
@@ -124,8 +134,9 @@ impl ViewerApp {
         if let Some(s) = &self.status {
             ui.weak(s.as_str());
         }
+        self.new_registration_panel(ui);
         let Some(scene) = self.scene.as_mut() else {
-            ui.label("Open a registration: fr-viewer DIR (the --out folder of fr register).");
+            ui.label("Open a registration: fr-viewer DIR (the --out folder of fr register), or start one from files above.");
             return;
         };
         for w in &scene.warnings {
@@ -495,12 +506,132 @@ impl ViewerApp {
         }
     }
 
-    /// Opens what was dropped on the window: a folder, or the folder of a dropped file (e.g.
-    /// its report.json or registered.obj).
+    /// Opens what was dropped on the window: one folder, or one file of a registration folder
+    /// (e.g. its report.json or registered.obj), opens that registration; other files (source
+    /// mesh, target scan, landmark files, any number at once) go to the "New registration"
+    /// panel by role (see [`crate::new_registration`]).
     pub fn open_dropped(&mut self, paths: &[PathBuf]) {
-        let Some(p) = paths.first() else { return };
-        let dir = if p.is_dir() { p.clone() } else { p.parent().map(Path::to_path_buf).unwrap_or_default() };
-        self.open(&dir);
+        let [p] = paths else {
+            self.assign_files(paths);
+            return;
+        };
+        let in_registration = p.parent().is_some_and(|d| d.join("report.json").is_file());
+        if p.is_dir() || in_registration {
+            let dir = if p.is_dir() { p.clone() } else { p.parent().map(Path::to_path_buf).unwrap_or_default() };
+            self.open(&dir);
+        } else {
+            self.assign_files(paths);
+        }
+    }
+
+    /// Gives dropped files their roles in the "New registration" panel; errors are shown and
+    /// leave the panel as it was.
+    fn assign_files(&mut self, paths: &[PathBuf]) {
+        if paths.is_empty() {
+            return;
+        }
+        match self.new_reg.assign(paths) {
+            Ok(()) => {
+                self.error = None;
+                self.reveal_new_reg = true;
+                self.status = Some(format!("{} file(s) assigned in New registration; press Register", paths.len()));
+            }
+            Err(e) => {
+                self.error = Some(e);
+                self.status = None;
+            }
+        }
+    }
+
+    /// Starts the registration of the panel's files in a worker thread (refused while one runs).
+    pub fn start_registration(&mut self) {
+        if self.register_job.is_some() {
+            return;
+        }
+        match self.new_reg.request().and_then(RegisterJob::start) {
+            Ok(job) => {
+                self.error = None;
+                self.status = Some(format!("registering into {}", job.request.out.display()));
+                self.register_job = Some(job);
+            }
+            Err(e) => self.error = Some(e),
+        }
+    }
+
+    /// Collects a finished new registration: opens its folder, or shows why it failed.
+    fn poll_registration(&mut self, ctx: &egui::Context) {
+        let Some(job) = &self.register_job else { return };
+        match job.try_result() {
+            None => ctx.request_repaint_after(std::time::Duration::from_millis(50)),
+            Some(r) => {
+                let secs = job.started.elapsed().as_secs_f64();
+                self.register_job = None;
+                match r {
+                    Ok(dir) => {
+                        self.open(&dir);
+                        self.new_reg.out_edited = false;
+                        self.new_reg.refresh_out();
+                        if self.error.is_none() {
+                            self.status = Some(format!("registered in {secs:.1} s; opened {}", dir.display()));
+                        }
+                    }
+                    Err(e) => {
+                        self.error = Some(format!("registration failed: {e}"));
+                        self.status = None;
+                    }
+                }
+                ctx.request_repaint();
+            }
+        }
+    }
+
+    /// The "New registration" panel: the input files, the output folder, Register.
+    fn new_registration_panel(&mut self, ui: &mut egui::Ui) {
+        let reveal = std::mem::take(&mut self.reveal_new_reg).then_some(true);
+        egui::CollapsingHeader::new("New registration").default_open(self.scene.is_none()).open(reveal).show(ui, |ui| {
+            ui.weak("Drop source mesh + target scan + landmark files on the window, or type the paths.");
+            let nr = &mut self.new_reg;
+            let mut target_changed = false;
+            egui::Grid::new("new_registration").num_columns(2).show(ui, |ui| {
+                for (label, field) in [
+                    ("Source mesh:", &mut nr.source),
+                    ("Target scan:", &mut nr.target),
+                    ("Source landmarks:", &mut nr.source_landmarks),
+                    ("Target landmarks (optional):", &mut nr.target_landmarks),
+                ] {
+                    let l = ui.label(label);
+                    let r = ui.text_edit_singleline(field).labelled_by(l.id);
+                    target_changed |= label == "Target scan:" && r.changed();
+                    ui.end_row();
+                }
+                let l = ui.label("Output folder:");
+                if ui.text_edit_singleline(&mut nr.out).labelled_by(l.id).changed() {
+                    nr.out_edited = true;
+                }
+                ui.end_row();
+            });
+            if target_changed {
+                nr.refresh_out();
+            }
+            if let Some(n) = &nr.choice_note {
+                ui.weak(n.as_str());
+            }
+            let running = self.register_job.is_some();
+            ui.horizontal(|ui| {
+                if ui.add_enabled(!running, egui::Button::new("Swap source/target")).clicked() {
+                    self.new_reg.swap();
+                }
+                if ui.add_enabled(!running, egui::Button::new("Register")).clicked() {
+                    self.start_registration();
+                }
+            });
+            if let Some(job) = &self.register_job {
+                ui.horizontal(|ui| {
+                    ui.spinner();
+                    ui.label(format!("Registering: {} ({:.1} s)", job.stage(), job.started.elapsed().as_secs_f64()));
+                });
+            }
+        });
     }
 
     /// The close-with-unsaved-changes prompt.
@@ -578,6 +709,7 @@ impl ViewerApp {
         if !dropped.is_empty() {
             self.open_dropped(&dropped);
         }
+        self.poll_registration(ui.ctx());
         let dt = ui.input(|i| i.stable_dt).min(0.1) as f64;
         let playing = self.playing;
         if let Some(s) = self.scene.as_mut() {
@@ -631,7 +763,7 @@ impl eframe::App for ViewerApp {
             ui.painter().text(
                 r.center(),
                 egui::Align2::CENTER_CENTER,
-                "Drop a registration folder (or a file in it) to open it",
+                "Drop a registration folder (or a file in it) to open it,\nor source + target + landmark files for a new registration",
                 egui::FontId::proportional(20.0),
                 Color32::WHITE,
             );

@@ -5,6 +5,7 @@
 //! - [`render`]: offscreen wgpu renderer (usable headless);
 //! - [`heatmap`]: distance of the fitted mesh to the scan and its colour map;
 //! - [`animation`]: playback of a retargeted animation GLB;
+//! - [`new_registration`]: a new registration from loose source / target / landmark files;
 //! - [`app`]: the eframe app (side panel + 3-D view).
 //!
 //! Loading errors are shown in the window, never panics.
@@ -13,6 +14,7 @@ pub mod animation;
 pub mod app;
 pub mod camera;
 pub mod heatmap;
+pub mod new_registration;
 pub mod render;
 pub mod scene;
 
