@@ -21,9 +21,10 @@
 //! The UV channel and the texture travel with the triangles. Vertex ids change (merged and
 //! dropped vertices); [`Cleaned::vertex_map`] gives each input vertex's new id.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::VecDeque;
 
 use glam::DVec3;
+use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::spatial::PointTree;
@@ -146,58 +147,121 @@ pub fn clean(mesh: &Mesh, params: &CleanParams, what: &str) -> Result<Cleaned> {
     let diag = mesh.bounds().diagonal();
 
     // 1. Merge: each vertex → the lowest index within the merge radius (representatives only).
+    // The radius queries run in parallel; the assignment runs in index order, as if sequential.
     let mut rep: Vec<u32> = (0..n as u32).collect();
     let radius = params.merge_distance.max(0.0) * diag;
     if radius > 0.0 {
         let tree = PointTree::new(&mesh.positions);
-        for i in 0..n {
-            if rep[i] != i as u32 {
+        let close: Vec<(u32, Vec<u32>)> = (0..n)
+            .into_par_iter()
+            .with_min_len(1024)
+            .filter_map(|i| {
+                let mut js: Vec<u32> = tree.within(mesh.positions[i], radius).into_iter().filter(|&j| j as usize > i).collect();
+                if js.is_empty() {
+                    None
+                } else {
+                    js.sort_unstable();
+                    Some((i as u32, js))
+                }
+            })
+            .collect();
+        for (i, js) in close {
+            if rep[i as usize] != i {
                 continue;
             }
-            for j in tree.within(mesh.positions[i], radius) {
-                let j = j as usize;
-                if j > i && rep[j] == j as u32 {
-                    rep[j] = i as u32;
+            for j in js {
+                if rep[j as usize] == j {
+                    rep[j as usize] = i;
                 }
             }
         }
     } else {
-        let mut first: HashMap<[u64; 3], u32> = HashMap::with_capacity(n);
-        for (i, p) in mesh.positions.iter().enumerate() {
-            let key = p.to_array().map(|x| if x == 0.0 { 0 } else { x.to_bits() });
-            rep[i] = *first.entry(key).or_insert(i as u32);
+        // Bit-identical positions (−0 = +0): sort the keys, the lowest index of each run is kept.
+        let key = |p: &DVec3| p.to_array().map(|x| if x == 0.0 { 0 } else { x.to_bits() });
+        let mut order: Vec<([u64; 3], u32)> = mesh.positions.par_iter().enumerate().map(|(i, p)| (key(p), i as u32)).collect();
+        order.par_sort_unstable();
+        for run in order.chunk_by(|a, b| a.0 == b.0) {
+            for &(_, i) in run {
+                rep[i as usize] = run[0].1;
+            }
         }
     }
     report.merged_vertices = rep.iter().enumerate().filter(|&(i, &r)| r != i as u32).count();
 
-    // 2. Degenerate and duplicate triangles.
+    // 2. Degenerate and duplicate triangles. Each triangle's class is computed in parallel; of
+    // the triangles that pass the first three tests, the lowest-numbered of each vertex set is
+    // kept and the others are duplicates.
+    const REPEATED: u8 = 1;
+    const ZERO_AREA: u8 = 2;
+    const SLIVER: u8 = 3;
+    const DUPLICATE: u8 = 4;
+    let mut class: Vec<u8> = mesh
+        .triangles
+        .par_iter()
+        .with_min_len(4096)
+        .map(|t| {
+            let t = t.map(|i| rep[i as usize]);
+            if t[0] == t[1] || t[1] == t[2] || t[0] == t[2] {
+                return REPEATED;
+            }
+            let q = triangle_quality(mesh.positions[t[0] as usize], mesh.positions[t[1] as usize], mesh.positions[t[2] as usize]);
+            if q <= 0.0 {
+                ZERO_AREA
+            } else if q < params.min_quality {
+                SLIVER
+            } else {
+                0
+            }
+        })
+        .collect();
+    {
+        // Sorted vertex sets, bucketed by their lowest vertex (a counting sort), each bucket
+        // sorted by (middle, highest, triangle).
+        let sorted_key = |f: usize| {
+            let mut k = mesh.triangles[f].map(|i| rep[i as usize]);
+            k.sort_unstable();
+            k
+        };
+        let candidates = (0..mesh.triangles.len()).filter(|&f| class[f] == 0);
+        let buckets = Buckets::new(n, candidates.map(|f| (sorted_key(f)[0], f as u32)));
+        let mut keyed: Vec<(u32, u32, u32)> = buckets
+            .items
+            .par_iter()
+            .with_min_len(4096)
+            .map(|&f| {
+                let k = sorted_key(f as usize);
+                (k[1], k[2], f)
+            })
+            .collect();
+        buckets.sort_each(&mut keyed);
+        let mut dups = Vec::new();
+        for b in 0..n {
+            let r = buckets.range(b);
+            for w in keyed[r].windows(2) {
+                if (w[0].0, w[0].1) == (w[1].0, w[1].1) {
+                    dups.push(w[1].2);
+                }
+            }
+        }
+        for f in dups {
+            class[f as usize] = DUPLICATE;
+        }
+    }
     let mut keep: Vec<usize> = Vec::with_capacity(mesh.triangles.len());
     let mut tris: Vec<[u32; 3]> = Vec::with_capacity(mesh.triangles.len());
-    let mut seen: HashMap<[u32; 3], usize> = HashMap::with_capacity(mesh.triangles.len());
     for (f, t) in mesh.triangles.iter().enumerate() {
-        let t = t.map(|i| rep[i as usize]);
-        if t[0] == t[1] || t[1] == t[2] || t[0] == t[2] {
-            report.repeated_vertex_triangles += 1;
-            continue;
+        match class[f] {
+            REPEATED => report.repeated_vertex_triangles += 1,
+            ZERO_AREA => report.zero_area_triangles += 1,
+            SLIVER => report.sliver_triangles += 1,
+            DUPLICATE => report.duplicate_triangles += 1,
+            _ => {
+                keep.push(f);
+                tris.push(t.map(|i| rep[i as usize]));
+            }
         }
-        let q = triangle_quality(mesh.positions[t[0] as usize], mesh.positions[t[1] as usize], mesh.positions[t[2] as usize]);
-        if q <= 0.0 {
-            report.zero_area_triangles += 1;
-            continue;
-        }
-        if q < params.min_quality {
-            report.sliver_triangles += 1;
-            continue;
-        }
-        let mut key = t;
-        key.sort_unstable();
-        if seen.insert(key, f).is_some() {
-            report.duplicate_triangles += 1;
-            continue;
-        }
-        keep.push(f);
-        tris.push(t);
     }
+    drop(class);
     if tris.is_empty() {
         return Err(Error::mesh(what, format!("every one of its {} triangles is degenerate (zero area, sliver or repeated vertex)", mesh.triangles.len())));
     }
@@ -222,20 +286,30 @@ pub fn clean(mesh: &Mesh, params: &CleanParams, what: &str) -> Result<Cleaned> {
             }
         }
     }
-    let mut piece_of_root: HashMap<u32, usize> = HashMap::new();
+    // Pieces are numbered in the order their first triangle comes; areas are summed in
+    // triangle order.
+    let areas: Vec<f64> = tris
+        .par_iter()
+        .with_min_len(4096)
+        .map(|t| {
+            let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
+            0.5 * (b - a).cross(c - a).length()
+        })
+        .collect();
+    let mut piece_of_root: Vec<u32> = vec![u32::MAX; n];
     let mut piece_area: Vec<f64> = Vec::new();
     let mut tri_piece: Vec<usize> = Vec::with_capacity(tris.len());
-    for t in &tris {
-        let root = find(&mut parent, t[0]);
-        let next = piece_area.len();
-        let p = *piece_of_root.entry(root).or_insert(next);
-        if p == next {
+    for (t, &area) in tris.iter().zip(&areas) {
+        let root = find(&mut parent, t[0]) as usize;
+        if piece_of_root[root] == u32::MAX {
+            piece_of_root[root] = piece_area.len() as u32;
             piece_area.push(0.0);
         }
-        let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
-        piece_area[p] += 0.5 * (b - a).cross(c - a).length();
+        let p = piece_of_root[root] as usize;
+        piece_area[p] += area;
         tri_piece.push(p);
     }
+    drop((areas, piece_of_root, parent));
     report.pieces = piece_area.len();
     let largest = piece_area.iter().cloned().fold(0.0, f64::max);
     let keep_piece: Vec<bool> = piece_area.iter().map(|&a| a >= params.min_piece_area_fraction * largest).collect();
@@ -252,6 +326,7 @@ pub fn clean(mesh: &Mesh, params: &CleanParams, what: &str) -> Result<Cleaned> {
             report.dropped_piece_triangles += 1;
         }
     }
+    drop((keep, tris, tri_piece));
 
     // Compact the vertices: used representatives, in input order.
     let mut used = vec![false; n];
@@ -271,12 +346,13 @@ pub fn clean(mesh: &Mesh, params: &CleanParams, what: &str) -> Result<Cleaned> {
     let vertex_map: Vec<Option<u32>> = (0..n).map(|i| new_id[rep[i] as usize]).collect();
     report.unreferenced_vertices = (0..n).filter(|&i| rep[i] == i as u32 && !used[i]).count();
     let mut triangles: Vec<[u32; 3]> = kept_tris.iter().map(|t| t.map(|v| new_id[v as usize].unwrap_or(0))).collect();
+    drop((kept_tris, new_id, used, rep));
     let mut uv = mesh.uv.as_ref().map(|uv| UvChannel { coords: uv.coords.clone(), triangles: kept_faces.iter().map(|&f| uv.triangles[f]).collect() });
 
     // 4. Orientation, 5. edge statistics.
-    let edges = edge_map(&triangles);
+    let edges = Edges::new(positions.len(), &triangles);
     if params.orient {
-        let flip = orientation_flips(&triangles, &edges, &kept_piece);
+        let flip = orientation_flips(&triangles, &edges, &kept_piece, piece_area.len());
         for (f, &fl) in flip.iter().enumerate() {
             if fl {
                 triangles[f].swap(1, 2);
@@ -287,8 +363,8 @@ pub fn clean(mesh: &Mesh, params: &CleanParams, what: &str) -> Result<Cleaned> {
             }
         }
     }
-    report.non_manifold_edges = edges.values().filter(|fs| fs.len() > 2).count();
-    let (loops, holes) = border_loops(&positions, &edges, &kept_piece);
+    report.non_manifold_edges = edges.iter().filter(|e| e.faces.len() > 2).count();
+    let (loops, holes) = border_loops(&positions, &triangles, &edges, &kept_piece, piece_area.len());
     report.border_loops = loops;
     report.holes = holes;
     report.output_vertices = positions.len();
@@ -298,16 +374,102 @@ pub fn clean(mesh: &Mesh, params: &CleanParams, what: &str) -> Result<Cleaned> {
     Ok(Cleaned { mesh: out, vertex_map, report })
 }
 
-/// Undirected edge (lo, hi) → the triangles using it, in triangle order.
-fn edge_map(triangles: &[[u32; 3]]) -> HashMap<(u32, u32), Vec<u32>> {
-    let mut m: HashMap<(u32, u32), Vec<u32>> = HashMap::with_capacity(triangles.len() * 2);
-    for (f, t) in triangles.iter().enumerate() {
-        for k in 0..3 {
-            let (a, b) = (t[k], t[(k + 1) % 3]);
-            m.entry((a.min(b), a.max(b))).or_default().push(f as u32);
+/// Items grouped by a vertex id (a counting sort, stable: each bucket keeps the input order).
+struct Buckets {
+    start: Vec<u32>,
+    items: Vec<u32>,
+}
+
+impl Buckets {
+    /// `pairs`: (bucket in 0..n, item).
+    fn new(n: usize, pairs: impl Iterator<Item = (u32, u32)> + Clone) -> Buckets {
+        let mut start = vec![0u32; n + 1];
+        for (b, _) in pairs.clone() {
+            start[b as usize + 1] += 1;
+        }
+        for i in 0..n {
+            start[i + 1] += start[i];
+        }
+        let mut fill = start.clone();
+        let mut items = vec![0u32; start[n] as usize];
+        for (b, x) in pairs {
+            items[fill[b as usize] as usize] = x;
+            fill[b as usize] += 1;
+        }
+        Buckets { start, items }
+    }
+
+    fn range(&self, b: usize) -> std::ops::Range<usize> {
+        self.start[b] as usize..self.start[b + 1] as usize
+    }
+
+    /// Sorts each bucket's part of `values` (one value per item, in item order).
+    fn sort_each<T: Ord + Send>(&self, values: &mut [T]) {
+        for b in 0..self.start.len() - 1 {
+            values[self.range(b)].sort_unstable();
         }
     }
-    m
+}
+
+/// One undirected edge and the triangles using it, in triangle order.
+struct Edge<'a> {
+    lo: u32,
+    hi: u32,
+    faces: &'a [u32],
+}
+
+/// The undirected edges of a triangle list, sorted by (lo, hi), each with the triangles using it
+/// in triangle order; and, for each triangle side k (the edge t[k] → t[k+1]), its edge id.
+struct Edges {
+    /// (lo, hi) of each edge.
+    ends: Vec<(u32, u32)>,
+    /// Edge e's triangles: `faces[start[e]..start[e + 1]]`.
+    start: Vec<u32>,
+    faces: Vec<u32>,
+    /// Edge id of each triangle side.
+    side: Vec<[u32; 3]>,
+}
+
+impl Edges {
+    fn new(n: usize, triangles: &[[u32; 3]]) -> Edges {
+        // Sides bucketed by their lower vertex (in triangle order), then each bucket sorted by
+        // (higher vertex, triangle): the order of a sort by (lo, hi, triangle).
+        let sides = triangles.iter().enumerate().flat_map(|(f, t)| (0..3).map(move |k| (t[k].min(t[(k + 1) % 3]), (3 * f + k) as u32)));
+        let buckets = Buckets::new(n, sides);
+        let other = |s: u32| {
+            let (f, k) = (s as usize / 3, s as usize % 3);
+            let t = triangles[f];
+            t[k].max(t[(k + 1) % 3])
+        };
+        let mut sorted: Vec<(u32, u32)> = buckets.items.par_iter().with_min_len(4096).map(|&s| (other(s), s)).collect();
+        buckets.sort_each(&mut sorted);
+        let mut ends = Vec::with_capacity(triangles.len() * 3 / 2 + 16);
+        let mut start = Vec::with_capacity(triangles.len() * 3 / 2 + 17);
+        let mut faces = Vec::with_capacity(triangles.len() * 3);
+        let mut side = vec![[0u32; 3]; triangles.len()];
+        for lo in 0..n {
+            let v = &sorted[buckets.range(lo)];
+            for (i, &(hi, s)) in v.iter().enumerate() {
+                if i == 0 || v[i - 1].0 != hi {
+                    ends.push((lo as u32, hi));
+                    start.push(faces.len() as u32);
+                }
+                faces.push(s / 3);
+                side[s as usize / 3][s as usize % 3] = ends.len() as u32 - 1;
+            }
+        }
+        start.push(faces.len() as u32);
+        Edges { ends, start, faces, side }
+    }
+
+    fn get(&self, e: u32) -> Edge<'_> {
+        let (lo, hi) = self.ends[e as usize];
+        Edge { lo, hi, faces: &self.faces[self.start[e as usize] as usize..self.start[e as usize + 1] as usize] }
+    }
+
+    fn iter(&self) -> impl Iterator<Item = Edge<'_>> + '_ {
+        (0..self.ends.len() as u32).map(|e| self.get(e))
+    }
 }
 
 /// True when triangle `t` runs along the edge a → b (in its own winding).
@@ -318,24 +480,30 @@ fn runs(t: &[u32; 3], a: u32, b: u32) -> bool {
 /// Which triangles to flip so that neighbours across manifold edges wind consistently: breadth
 /// first from the lowest triangle of each unvisited patch, then, per piece, the minority
 /// orientation is the one flipped.
-fn orientation_flips(triangles: &[[u32; 3]], edges: &HashMap<(u32, u32), Vec<u32>>, piece: &[usize]) -> Vec<bool> {
+fn orientation_flips(triangles: &[[u32; 3]], edges: &Edges, piece: &[usize], pieces: usize) -> Vec<bool> {
     let nf = triangles.len();
     let mut flip = vec![false; nf];
     let mut visited = vec![false; nf];
     let mut patches: Vec<(usize, Vec<u32>)> = Vec::new();
+    let mut queue = VecDeque::new();
     for seed in 0..nf {
         if visited[seed] {
             continue;
         }
         visited[seed] = true;
         let mut members = vec![seed as u32];
-        let mut queue = VecDeque::from([seed as u32]);
+        queue.push_back(seed as u32);
         while let Some(f) = queue.pop_front() {
             let t = triangles[f as usize];
-            let ft = if flip[f as usize] { [t[0], t[2], t[1]] } else { t };
-            for k in 0..3 {
-                let (a, b) = (ft[k], ft[(k + 1) % 3]);
-                let Some(fs) = edges.get(&(a.min(b), a.max(b))) else { continue };
+            // The sides in the current winding: as stored, or reversed (t0 → t2 → t1 runs the
+            // stored sides 2, 1, 0 backwards).
+            let sides = if flip[f as usize] { [2, 1, 0] } else { [0, 1, 2] };
+            for k in sides {
+                let (mut a, mut b) = (t[k], t[(k + 1) % 3]);
+                if flip[f as usize] {
+                    std::mem::swap(&mut a, &mut b);
+                }
+                let fs = edges.get(edges.side[f as usize][k]).faces;
                 if fs.len() != 2 {
                     continue;
                 }
@@ -353,14 +521,14 @@ fn orientation_flips(triangles: &[[u32; 3]], edges: &HashMap<(u32, u32), Vec<u32
         patches.push((piece[seed], members));
     }
     // Per piece: keep the orientation most triangles already have.
-    let mut flipped_in_piece: HashMap<usize, (usize, usize)> = HashMap::new();
+    let mut flipped_in_piece: Vec<(usize, usize)> = vec![(0, 0); pieces];
     for (p, members) in &patches {
-        let e = flipped_in_piece.entry(*p).or_default();
+        let e = &mut flipped_in_piece[*p];
         e.0 += members.iter().filter(|&&f| flip[f as usize]).count();
         e.1 += members.len();
     }
     for (p, members) in &patches {
-        let (flipped, total) = flipped_in_piece[p];
+        let (flipped, total) = flipped_in_piece[*p];
         if 2 * flipped > total {
             for &f in members {
                 flip[f as usize] = !flip[f as usize];
@@ -374,11 +542,14 @@ fn orientation_flips(triangles: &[[u32; 3]], edges: &HashMap<(u32, u32), Vec<u32
 /// Each piece's longest loop is its outer edge when it is at least as long as the piece's
 /// bounding-box diagonal (the rim of any open sheet is); every other loop is a hole. (A closed
 /// scan with one hole has one short loop: a hole, not an edge.)
-fn border_loops(positions: &[DVec3], edges: &HashMap<(u32, u32), Vec<u32>>, piece: &[usize]) -> (usize, usize) {
+fn border_loops(positions: &[DVec3], triangles: &[[u32; 3]], edges: &Edges, piece: &[usize], pieces: usize) -> (usize, usize) {
     let n = positions.len();
+    // Border edges in (lo, hi) order, with their piece.
+    let border_edges: Vec<(u32, u32, usize)> = edges.iter().filter(|e| e.faces.len() == 1).map(|e| (e.lo, e.hi, piece[e.faces[0] as usize])).collect();
+    if border_edges.is_empty() {
+        return (0, 0);
+    }
     let mut nbr: Vec<Vec<u32>> = vec![Vec::new(); n];
-    let mut border_edges: Vec<(u32, u32, usize)> = edges.iter().filter(|(_, fs)| fs.len() == 1).map(|(&(a, b), fs)| (a, b, piece[fs[0] as usize])).collect();
-    border_edges.sort_unstable();
     for &(a, b, _) in &border_edges {
         nbr[a as usize].push(b);
         nbr[b as usize].push(a);
@@ -406,21 +577,22 @@ fn border_loops(positions: &[DVec3], edges: &HashMap<(u32, u32), Vec<u32>>, piec
     for &(a, b, _) in &border_edges {
         loops[comp[a as usize] as usize].1 += positions[a as usize].distance(positions[b as usize]);
     }
-    // Piece bounding boxes (over border vertices' pieces: every vertex of a piece's triangles).
-    let mut boxes: HashMap<usize, crate::Aabb> = HashMap::new();
-    for (f, fs) in edges.iter() {
-        let p = piece[fs[0] as usize];
-        let b = boxes.entry(p).or_insert(crate::Aabb::EMPTY);
-        *b = b.grow(positions[f.0 as usize]).grow(positions[f.1 as usize]);
-    }
-    let mut longest: HashMap<usize, usize> = HashMap::new();
-    for (i, &(p, len)) in loops.iter().enumerate() {
-        let e = longest.entry(p).or_insert(i);
-        if len > loops[*e].1 {
-            *e = i;
+    // Piece bounding boxes (every vertex of a piece's triangles).
+    let mut boxes: Vec<crate::Aabb> = vec![crate::Aabb::EMPTY; pieces];
+    for (t, &p) in triangles.iter().zip(piece) {
+        for &v in t {
+            boxes[p] = boxes[p].grow(positions[v as usize]);
         }
     }
-    let outer = longest.iter().filter(|&(p, &i)| loops[i].1 >= boxes.get(p).map_or(0.0, |b| b.diagonal())).count();
+    // Each piece's longest loop (the first of equal lengths).
+    let mut longest: Vec<Option<usize>> = vec![None; pieces];
+    for (i, &(p, len)) in loops.iter().enumerate() {
+        match longest[p] {
+            Some(j) if len <= loops[j].1 => {}
+            _ => longest[p] = Some(i),
+        }
+    }
+    let outer = longest.iter().enumerate().filter(|&(p, i)| i.is_some_and(|i| loops[i].1 >= boxes[p].diagonal())).count();
     (loops.len(), loops.len() - outer)
 }
 

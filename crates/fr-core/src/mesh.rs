@@ -6,6 +6,7 @@
 //! the glTF reader and writer flip v.
 
 use glam::{DVec2, DVec3};
+use rayon::prelude::*;
 use std::path::PathBuf;
 
 use crate::{Error, Result};
@@ -147,7 +148,7 @@ impl Mesh {
                 edges.push((a.min(b), a.max(b)));
             }
         }
-        edges.sort_unstable();
+        edges.par_sort_unstable();
         let mut border = vec![false; self.positions.len()];
         let mut i = 0;
         while i < edges.len() {
