@@ -121,6 +121,34 @@ fn dropped_files_register_and_open_like_the_pipeline() {
 
     // The next default output folder is a new one, never the one just written.
     assert_eq!(PathBuf::from(&h.state().new_reg.out), d.join("target_fr_2"));
+
+    // And the same files, byte for byte, as `fr register` (the workspace's binary) on them.
+    let cli = d.join("cli_out");
+    let status = std::process::Command::new(fr_binary())
+        .args(["register", "--quiet", "--src"])
+        .arg(d.join("source.obj"))
+        .arg("--tgt")
+        .arg(d.join("target.obj"))
+        .arg("--src-landmarks")
+        .arg(d.join("source_landmarks.json"))
+        .arg("--tgt-landmarks")
+        .arg(d.join("target_landmarks.json"))
+        .arg("--out")
+        .arg(&cli)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    for f in ["registered.obj", "registered.glb", "landmarks_target.json"] {
+        assert!(std::fs::read(out.join(f)).unwrap() == std::fs::read(cli.join(f)).unwrap(), "{f} differs from fr register's");
+    }
+}
+
+/// The workspace's `fr` binary (`cargo build -p fr-cli`; `cargo test --workspace` builds it).
+fn fr_binary() -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let fr = exe.parent().and_then(Path::parent).unwrap().join(format!("fr{}", std::env::consts::EXE_SUFFIX));
+    assert!(fr.is_file(), "{} is missing: build it first (cargo build -p fr-cli)", fr.display());
+    fr
 }
 
 #[test]
