@@ -156,7 +156,7 @@ pub struct BasisFit {
     pub accepted: usize,
     /// Samples tried.
     pub samples: usize,
-    /// Correspondence RMSE (target units) before the first and after the last iteration.
+    /// Correspondence RMSE (target units) at the first and at the last correspondence search.
     pub rmse_abs: [f64; 2],
 }
 
