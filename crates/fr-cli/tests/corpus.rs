@@ -260,9 +260,14 @@ fn sigint_stops_the_run_without_half_written_outputs() {
     let out = d.join("out");
     let (src, lm) = ict();
     let tgt = assets().join("lee_perry_smith/lee_perry_smith.obj");
-    let child =
-        std::process::Command::new(env!("CARGO_BIN_EXE_fr")).args(register_args(&src, &lm, &tgt, &out)).stderr(std::process::Stdio::piped()).spawn().unwrap();
-    std::thread::sleep(std::time::Duration::from_millis(1500));
+    // 40× the default alignment hypotheses: the run lasts many seconds on any machine, so the
+    // signal lands mid-run (a plain registration can finish before a fixed delay).
+    let config = d.join("slow.json");
+    std::fs::write(&config, r#"{"align": {"rotations": 4000}}"#).unwrap();
+    let mut args = register_args(&src, &lm, &tgt, &out);
+    args.extend(["--config", s(&config)]);
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_fr")).args(&args).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(800));
     let k = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status().expect("kill");
     assert!(k.success());
     let o = child.wait_with_output().unwrap();
