@@ -15,8 +15,17 @@ fn tmp_dir(test: &str) -> PathBuf {
 }
 
 /// A file of the shared data folder (beside the checkout).
+/// A file of the shared data set, from the repository's own copy in `assets/`: meshes at the same
+/// relative paths, landmark files in their original (shared) formats under `assets/shared_formats/`.
 fn data(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data").join(rel)
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets");
+    match rel {
+        "ict_face/landmarks_ibug68.json" => assets.join("shared_formats/ict_landmarks_ibug68.json"),
+        "cases/ict_remesh_clean/case_000/source_landmarks.json" => assets.join("shared_formats/case_000_source_landmarks.json"),
+        "cases/ict_remesh_clean/case_000/target_landmarks.json" => assets.join("shared_formats/case_000_target_landmarks.json"),
+        "lee_perry_smith/landmarks_approx.json" => assets.join("shared_formats/lee_landmarks_approx.json"),
+        _ => assets.join(rel),
+    }
 }
 
 /// A unit square in two triangles with a UV seam along its diagonal (vertices 0 and 2 have
