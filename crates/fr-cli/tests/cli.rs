@@ -329,3 +329,14 @@ fn a_shape_basis_is_fitted_and_reported_and_a_wrong_one_refused() {
     assert!(err.contains("lee_perry_smith.obj"), "{err}");
     assert!(!bad_out.exists() || std::fs::read_dir(&bad_out).unwrap().next().is_none());
 }
+
+/// The README's first set-up command is `cargo run --release -p fr-cli -- demo`: with a second
+/// binary in the package (fr-kernel), that only works while `default-run` names `fr`.
+#[test]
+fn cargo_run_of_the_package_runs_fr() {
+    let manifest = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml")).unwrap();
+    let bins = manifest.matches("[[bin]]").count();
+    assert!(bins <= 1 || manifest.lines().any(|l| l.trim() == r#"default-run = "fr""#), "{bins} binaries and no `default-run = \"fr\"`");
+    let readme = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../README.md")).unwrap();
+    assert!(readme.contains("cargo run --release -p fr-cli -- demo"), "the README's set-up command changed: update this test");
+}
