@@ -36,6 +36,7 @@ pub mod error;
 pub mod icp;
 pub mod io;
 pub mod landmarks;
+pub mod lu;
 pub mod mesh;
 pub mod metrics;
 pub mod mvc;

@@ -8,7 +8,8 @@
 //! ⎣ Pᵀ      0  0 ⎦ ⎣ A ⎦   ⎣ 0 ⎦
 //! ```
 //!
-//! by dense LU (the (K+4)×(K+4) system, three right-hand sides at once), then move any point by
+//! by dense LU ([`crate::lu`], blocked, the (K+4)×(K+4) system, three right-hand sides at once),
+//! then move any point by
 //!
 //! ```text
 //! v' = v + Σᵢ Wᵢ ‖v − pᵢ‖ + a + Aᵀ v
@@ -36,7 +37,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use glam::{DMat3, DVec3};
-use nalgebra::{DMatrix, Matrix3};
+use nalgebra::Matrix3;
 use rayon::prelude::*;
 
 use crate::{Error, Result};
@@ -208,34 +209,33 @@ impl Tps {
         }
         check_control_points(src, "tps")?;
         let n = k + 4;
-        let mut s = DMatrix::<f64>::zeros(n, n);
+        // The symmetric system [K − λI  P; Pᵀ 0] (row-major), right-hand side the displacements.
+        let mut s = vec![0.0f64; n * n];
         for i in 0..k {
             for j in (i + 1)..k {
                 let r = src[i].distance(src[j]);
-                s[(i, j)] = r;
-                s[(j, i)] = r;
+                s[i * n + j] = r;
+                s[j * n + i] = r;
             }
-            s[(i, i)] = -regularization_abs;
-            s[(i, k)] = 1.0;
-            s[(k, i)] = 1.0;
+            s[i * n + i] = -regularization_abs;
+            s[i * n + k] = 1.0;
+            s[k * n + i] = 1.0;
             for c in 0..3 {
-                s[(i, k + 1 + c)] = src[i][c];
-                s[(k + 1 + c, i)] = src[i][c];
+                s[i * n + k + 1 + c] = src[i][c];
+                s[(k + 1 + c) * n + i] = src[i][c];
             }
         }
-        let mut rhs = DMatrix::<f64>::zeros(n, 3);
+        let mut sol = vec![0.0f64; n * 3];
         for i in 0..k {
             let d = dst[i] - src[i];
-            for c in 0..3 {
-                rhs[(i, c)] = d[c];
-            }
+            sol[i * 3..i * 3 + 3].copy_from_slice(&d.to_array());
         }
-        let lu = s.lu();
-        let sol = lu
-            .solve(&rhs)
-            .filter(|m| m.iter().all(|v| v.is_finite()))
-            .ok_or_else(|| Error::numerical("tps", "the TPS system is singular (duplicate or coplanar control points)"))?;
-        let row = |i: usize| DVec3::new(sol[(i, 0)], sol[(i, 1)], sol[(i, 2)]);
+        let singular = || Error::numerical("tps", "the TPS system is singular (duplicate or coplanar control points)");
+        crate::lu::Lu::factor(s, n).ok_or_else(singular)?.solve_in_place(&mut sol, 3);
+        if !sol.iter().all(|v| v.is_finite()) {
+            return Err(singular());
+        }
+        let row = |i: usize| DVec3::new(sol[3 * i], sol[3 * i + 1], sol[3 * i + 2]);
         let weights = (0..k).map(row).collect();
         let offset = row(k);
         // displacement_c += Σ_a A[a][c] v_a  →  linear matrix L with L * v; column a = row(k+1+a).
