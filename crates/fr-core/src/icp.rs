@@ -138,7 +138,8 @@ impl<'a> IcpTarget<'a> {
 /// A pair: transformed-source point, target point, squared distance, tie-break key.
 type Pair = (DVec3, DVec3, f64, u64);
 
-/// Accepted pairs under transform `t`, sorted by distance (ties by a stable key), trimmed.
+/// Accepted pairs under transform `t`, the worst `trim_fraction` by distance (ties by a stable
+/// key) dropped.
 /// `order`: the source indices in the order the searches run (speed only; see
 /// [`PointTree::nearest_in_order`]).
 fn correspondences(source: Cloud, target: IcpTarget, t: &Similarity, params: &IcpParams, max_d2: f64, order: &[u32]) -> Vec<Pair> {
@@ -147,21 +148,24 @@ fn correspondences(source: Cloud, target: IcpTarget, t: &Similarity, params: &Ic
         (Some(c), Some(a), Some(b)) => a.dot(b) >= c,
         _ => true,
     };
-    let xs: Vec<DVec3> = source.points.par_iter().with_min_len(1024).map(|&p| t.apply(p)).collect();
-    let nearest = target.tree.nearest_in_order(&xs, order);
-    let mut pairs: Vec<Pair> = (0..xs.len())
-        .into_par_iter()
-        .with_min_len(1024)
-        .filter_map(|i| {
-            let (j, d2) = nearest[i]?;
+    // One pass in the search order (Morton order of the source: consecutive searches share
+    // cached tree nodes); the pairs come out in that order.
+    let mut pairs: Vec<Pair> = order
+        .par_iter()
+        .with_min_len(256)
+        .filter_map(|&i| {
+            let i = i as usize;
+            let x = t.apply(source.points[i]);
+            let (j, d2) = target.tree.nearest(x)?;
             let j = j as usize;
             let ok = d2 <= max_d2
                 && normals_ok(source.normals.map(|n| t.rotate(n[i])), target.normals.map(|n| n[j]))
                 && !(params.reject_border && target.border.is_some_and(|b| b[j]));
-            ok.then(|| (xs[i], target.tree.points()[j], d2, i as u64))
+            ok.then(|| (x, target.tree.points()[j], d2, i as u64))
         })
         .collect();
     if params.symmetric {
+        let xs: Vec<DVec3> = source.points.par_iter().with_min_len(1024).map(|&p| t.apply(p)).collect();
         let src_tree = PointTree::new(&xs);
         let tp = target.tree.points();
         // Target points near the transformed source only (its box grown by the gate).
@@ -190,9 +194,12 @@ fn correspondences(source: Cloud, target: IcpTarget, t: &Similarity, params: &Ic
         pairs.extend(reverse);
     }
     if params.trim_fraction > 0.0 && pairs.len() > 3 {
-        pairs.sort_by(|a, b| a.2.total_cmp(&b.2).then(a.3.cmp(&b.3)));
+        // The `keep` best by (distance, key) — a unique set; their order is the selection's.
         let keep = (((1.0 - params.trim_fraction.clamp(0.0, 1.0)) * pairs.len() as f64).ceil() as usize).max(3);
-        pairs.truncate(keep);
+        if keep < pairs.len() {
+            pairs.select_nth_unstable_by(keep, |a, b| a.2.total_cmp(&b.2).then(a.3.cmp(&b.3)));
+            pairs.truncate(keep);
+        }
     }
     pairs
 }

@@ -22,6 +22,9 @@ use rayon::prelude::*;
 
 /// Panel width.
 const NB: usize = 32;
+/// Trailing blocks with fewer entries than this are updated on the calling thread (task
+/// overhead would exceed the work).
+const PAR_MIN: usize = 256 * 256;
 
 /// An LU factorisation `P A = L U` (see the module docs).
 #[derive(Debug, Clone)]
@@ -90,7 +93,11 @@ impl Lu {
             // Trailing update A₂₂ ← A₂₂ − L₂₁ U₁₂, one row per task.
             let (upper, lower) = a.split_at_mut(ke * n);
             let u12 = &upper[kb * n..];
-            lower.par_chunks_mut(n).with_min_len(8).for_each(|row| update_row(row, u12, n, kb, ke));
+            if (n - ke) * (n - ke) >= PAR_MIN {
+                lower.par_chunks_mut(n).with_min_len(8).for_each(|row| update_row(row, u12, n, kb, ke));
+            } else {
+                lower.chunks_exact_mut(n).for_each(|row| update_row(row, u12, n, kb, ke));
+            }
         }
         Some(Lu { n, lu: a, pivots })
     }

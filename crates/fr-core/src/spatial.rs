@@ -22,7 +22,8 @@ impl PointTree {
         let arr: Vec<[f64; 3]> = points.iter().map(|p| p.to_array()).collect();
         // kiddo fails only on an empty slice (or more than u32::MAX points): no tree, every
         // query answers None.
-        let tree = if arr.is_empty() { None } else { ImmutableKdTree::new_from_slice(&arr).ok() };
+        // Built in parallel from 32 768 points on (kiddo's default starts at 262 144).
+        let tree = if arr.is_empty() { None } else { ImmutableKdTree::builder().with_parallel_construction_threshold(1 << 15).build_from_slice(&arr).ok() };
         PointTree { tree, points: points.to_vec(), bounds: Aabb::from_points(points) }
     }
 
