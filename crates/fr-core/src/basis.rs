@@ -309,7 +309,8 @@ mod tests {
     fn recovers_the_coefficients_and_the_similarity_of_an_exact_target() {
         let (source, basis) = setup();
         let truth = [0.7, -0.5, 0.4];
-        let s_true = Similarity { rotation: DMat3::from_axis_angle(DVec3::new(1.0, 2.0, 3.0).normalize(), 0.15), scale: 1.7, translation: DVec3::new(0.3, -0.2, 0.5) };
+        let s_true =
+            Similarity { rotation: DMat3::from_axis_angle(DVec3::new(1.0, 2.0, 3.0).normalize(), 0.15), scale: 1.7, translation: DVec3::new(0.3, -0.2, 0.5) };
         let target_mesh = source.with_positions(basis.apply(&source.positions, &truth).into_iter().map(|p| s_true.apply(p)).collect());
         let bvh = Bvh::from_mesh(&target_mesh);
         let face_normals = target_mesh.face_normals();
