@@ -311,8 +311,12 @@ fn read_npy(path: &Path) -> Result<(Vec<f64>, Vec<usize>)> {
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
         return Err(bad("no NUMPY magic"));
     }
-    let (hlen, start) =
-        if bytes[6] == 1 { (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10) } else { (u32::from_le_bytes(bytes[8..12].try_into()?) as usize, 12) };
+    let (hlen, start) = if bytes[6] == 1 {
+        (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10)
+    } else {
+        let len: [u8; 4] = bytes.get(8..12).ok_or_else(|| bad("short header"))?.try_into()?;
+        (u32::from_le_bytes(len) as usize, 12)
+    };
     let header = std::str::from_utf8(bytes.get(start..start + hlen).ok_or_else(|| bad("short header"))?)?;
     let descr = header.split("'descr':").nth(1).and_then(|s| s.split('\'').nth(1)).ok_or_else(|| bad("no descr"))?;
     if header.contains("'fortran_order': True") {
@@ -320,11 +324,11 @@ fn read_npy(path: &Path) -> Result<(Vec<f64>, Vec<usize>)> {
     }
     let shape_s = header.split("'shape':").nth(1).and_then(|s| s.split('(').nth(1)).and_then(|s| s.split(')').next()).ok_or_else(|| bad("no shape"))?;
     let shape: Vec<usize> = shape_s.split(',').map(str::trim).filter(|s| !s.is_empty()).map(str::parse).collect::<Result<_, _>>().map_err(|_| bad("shape"))?;
-    let n: usize = shape.iter().product();
+    let n = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d)).ok_or_else(|| bad("shape too large"))?;
     let body = &bytes[start + hlen..];
     let data: Vec<f64> = match descr {
-        "<f8" => body.chunks_exact(8).take(n).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect(),
-        "<f4" => body.chunks_exact(4).take(n).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
+        "<f8" => body.as_chunks::<8>().0.iter().take(n).map(|c| f64::from_le_bytes(*c)).collect(),
+        "<f4" => body.as_chunks::<4>().0.iter().take(n).map(|c| f32::from_le_bytes(*c) as f64).collect(),
         other => return Err(bad(&format!("dtype {other}"))),
     };
     if data.len() != n {
