@@ -595,6 +595,23 @@ impl RayPre {
     }
 }
 
+/// A triangle hit during a cast: leaf slot, `t`, the unnormalised barycentrics `U, V, W` and
+/// `1/(U+V+W)` of [`RayPre::triangle`].
+type Candidate = (usize, f64, f64, f64, f64, f64);
+
+/// `|t|` of the end of `[a, b]` nearest to 0 (0 when the interval contains it): how near a box
+/// that a line crosses over `[a, b]` comes to the line's origin.
+#[inline(always)]
+fn nearest_abs_t(a: f64, b: f64) -> f64 {
+    if a > 0.0 {
+        a
+    } else if b < 0.0 {
+        -b
+    } else {
+        0.0
+    }
+}
+
 /// Squared distance from `p` to the node's box (0 inside).
 #[inline(always)]
 fn box_dist2(n: &Node, p: DVec3) -> f64 {
@@ -730,6 +747,15 @@ impl Bvh {
         &self.pairs[(i >> 1) as usize].0[(i & 1) as usize]
     }
 
+    /// The hit record of a cast's best candidate; `sign` −1 turns the `t` of a backward hit
+    /// (found along `dir`) into one along `−dir`.
+    #[inline]
+    fn hit(&self, (i, t, u, v, w, inv_det): Candidate, sign: f64) -> RayHit {
+        let [a, b, c] = self.tris[i];
+        let bary = DVec3::new(u * inv_det, v * inv_det, w * inv_det);
+        RayHit { t: sign * t, point: a * bary.x + b * bary.y + c * bary.z, triangle: self.ids[i], barycentric: bary }
+    }
+
     /// Closest point on any triangle to `p`, if one lies within `max_dist_abs` (inclusive;
     /// `f64::INFINITY` for no limit). `None` only if the BVH is empty, nothing is within
     /// `max_dist_abs`, or an argument is NaN / `max_dist_abs < 0`. Ties: lowest triangle index.
@@ -838,8 +864,8 @@ impl Bvh {
         // Per side: best key (t along that side's direction), triangle id, leaf slot, t, U, V, W, 1/det.
         let (mut kp, mut kn) = (t_max, t_max);
         let (mut tp, mut tn) = (u32::MAX, u32::MAX);
-        let mut bp: Option<(usize, f64, f64, f64, f64, f64)> = None;
-        let mut bn: Option<(usize, f64, f64, f64, f64, f64)> = None;
+        let mut bp: Option<Candidate> = None;
+        let mut bn: Option<Candidate> = None;
         let mut stack = [(0u32, 0.0f64, 0.0f64); STACK];
         let mut sp = 0usize;
         let (a, b) = pre.slab(self.node(0), -kn, kp);
@@ -875,16 +901,7 @@ impl Bvh {
                 if v0 || v1 {
                     if v0 && v1 {
                         // Nearer to the origin first (|t| of the interval's closest end).
-                        let key = |a: f64, b: f64| {
-                            if a > 0.0 {
-                                a
-                            } else if b < 0.0 {
-                                -b
-                            } else {
-                                0.0
-                            }
-                        };
-                        let (near, far, fa, fb) = if key(a1, b1) < key(a0, b0) { (c0 + 1, c0, a0, b0) } else { (c0, c0 + 1, a1, b1) };
+                        let (near, far, fa, fb) = if nearest_abs_t(a1, b1) < nearest_abs_t(a0, b0) { (c0 + 1, c0, a0, b0) } else { (c0, c0 + 1, a1, b1) };
                         stack[sp] = (far, fa, fb);
                         sp += 1;
                         node = near;
@@ -896,14 +913,7 @@ impl Bvh {
             }
             loop {
                 if sp == 0 {
-                    let hit = |b: Option<(usize, f64, f64, f64, f64, f64)>, sign: f64| {
-                        b.map(|(i, t, u, v, w, inv_det)| {
-                            let [a, b, c] = self.tris[i];
-                            let bary = DVec3::new(u * inv_det, v * inv_det, w * inv_det);
-                            RayHit { t: sign * t, point: a * bary.x + b * bary.y + c * bary.z, triangle: self.ids[i], barycentric: bary }
-                        })
-                    };
-                    return (hit(bp, 1.0), hit(bn, -1.0));
+                    return (bp.map(|c| self.hit(c, 1.0)), bn.map(|c| self.hit(c, -1.0)));
                 }
                 sp -= 1;
                 let (n, a, b) = stack[sp];
@@ -952,19 +962,17 @@ impl Bvh {
         let pre = RayPre::new(org, dir);
         let mut best_key = hi;
         let mut best_tri = u32::MAX;
-        let mut best: Option<(usize, f64, f64, f64, f64, f64)> = None; // slot, t, U, V, W, 1/det
+        let mut best: Option<Candidate> = None;
 
         // Entry key of a node's box for the current best, NaN when it can be skipped.
         let enter = |n: &Node, best_key: f64| -> f64 {
             let (a, b) = pre.slab(n, if LINE { -best_key } else { lo }, best_key);
             if !(a <= b) {
                 f64::NAN
-            } else if !LINE || a > 0.0 {
+            } else if !LINE {
                 a
-            } else if b < 0.0 {
-                -b
             } else {
-                0.0
+                nearest_abs_t(a, b)
             }
         };
 
@@ -1009,11 +1017,7 @@ impl Bvh {
             }
             loop {
                 if sp == 0 {
-                    return best.map(|(i, t, u, v, w, inv_det)| {
-                        let [a, b, c] = self.tris[i];
-                        let bary = DVec3::new(u * inv_det, v * inv_det, w * inv_det);
-                        RayHit { t, point: a * bary.x + b * bary.y + c * bary.z, triangle: self.ids[i], barycentric: bary }
-                    });
+                    return best.map(|c| self.hit(c, 1.0));
                 }
                 sp -= 1;
                 let (n, k) = stack[sp];

@@ -7,19 +7,14 @@ dir=${1:?registration folder}
 out=${2:?output png}
 bin=${3:-target/debug/fr-viewer}
 wait_s=${4:-8}
-# A display nobody uses (an Xvfb killed hard leaves its lock file and socket behind).
-n=$((100 + RANDOM % 400))
-while [ -e "/tmp/.X$n-lock" ] || [ -e "/tmp/.X11-unix/X$n" ]; do n=$((n + 1)); done
-display=:$n
-Xvfb "$display" -screen 0 1280x800x24 -nolisten tcp &
-xvfb_pid=$!
+. "$(dirname "${BASH_SOURCE[0]}")/xvfb.sh"
+start_xvfb
 viewer_pid=
 cleanup() {
   [ -n "$viewer_pid" ] && kill "$viewer_pid" 2>/dev/null || true
   kill "$xvfb_pid" 2>/dev/null || true
 }
 trap cleanup EXIT
-sleep 1
 DISPLAY=$display WGPU_BACKEND=${WGPU_BACKEND:-vulkan} "$bin" "$dir" &
 viewer_pid=$!
 sleep "$wait_s"

@@ -9,14 +9,9 @@ set -euo pipefail
 dir=${1:?registration folder}
 bin=${2:-target/release/fr-viewer}
 runs=${3:-7}
-# A display nobody uses (an Xvfb killed hard leaves its lock file and socket behind).
-n=$((100 + RANDOM % 400))
-while [ -e "/tmp/.X$n-lock" ] || [ -e "/tmp/.X11-unix/X$n" ]; do n=$((n + 1)); done
-display=:$n
-Xvfb "$display" -screen 0 1280x800x24 -nolisten tcp &
-xvfb_pid=$!
+. "$(dirname "${BASH_SOURCE[0]}")/xvfb.sh"
+start_xvfb
 trap 'kill "$xvfb_pid" 2>/dev/null || true' EXIT
-for _ in $(seq 50); do [ -e "/tmp/.X11-unix/X${display#:}" ] && break; sleep 0.1; done
 times=()
 for i in $(seq "$runs"); do
   line=$(DISPLAY=$display WGPU_BACKEND=${WGPU_BACKEND:-vulkan} FR_VIEWER_TIME_TO_FIRST_FRAME=exit timeout 60 "$bin" "$dir" 2>/dev/null | grep -m1 time_to_first_frame_s || true)
