@@ -3,11 +3,7 @@
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
-    let path = fr_fuzz::input_file("glb", data);
-    match fr_core::io::read_mesh_default(&path) {
-        Ok(mesh) => mesh.validate("fuzzed glb").expect("read_mesh returned an invalid mesh"),
-        Err(e) => fr_fuzz::check_error(&e),
-    }
+    let path = fr_fuzz::check_mesh_loader("glb", data);
     match fr_core::io::read_glb_morph_targets_default(&path) {
         Ok(set) => assert_eq!(set.names.len(), set.deltas.len()),
         Err(e) => fr_fuzz::check_error(&e),

@@ -3,9 +3,5 @@
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
-    let path = fr_fuzz::input_file("ply", data);
-    match fr_core::io::read_mesh_default(&path) {
-        Ok(mesh) => mesh.validate("fuzzed ply").expect("read_mesh returned an invalid mesh"),
-        Err(e) => fr_fuzz::check_error(&e),
-    }
+    fr_fuzz::check_mesh_loader("ply", data);
 });

@@ -20,3 +20,14 @@ pub fn input_file(ext: &str, data: &[u8]) -> PathBuf {
 pub fn check_error(e: &fr_core::Error) {
     assert!(!e.to_string().trim().is_empty(), "empty error message: {e:?}");
 }
+
+/// Loads `data` as a `.ext` mesh file: the mesh must validate, or the error must name the
+/// problem. Returns the input file's path (for targets that read it again).
+pub fn check_mesh_loader(ext: &str, data: &[u8]) -> PathBuf {
+    let path = input_file(ext, data);
+    match fr_core::io::read_mesh_default(&path) {
+        Ok(mesh) => mesh.validate(&format!("fuzzed {ext}")).expect("read_mesh returned an invalid mesh"),
+        Err(e) => check_error(&e),
+    }
+    path
+}

@@ -140,8 +140,9 @@ type Pair = (DVec3, DVec3, f64, u64);
 
 /// Accepted pairs under transform `t`, the worst `trim_fraction` by distance (ties by a stable
 /// key) dropped.
-/// `order`: the source indices in the order the searches run (speed only; see
-/// [`PointTree::nearest_in_order`]).
+/// `order`: the source indices in the order the searches run, which is also the order of the
+/// forward pairs (the kept set never depends on it; the fit's sums follow it, so it must stay
+/// fixed for a run to be deterministic).
 fn correspondences(source: Cloud, target: IcpTarget, t: &Similarity, params: &IcpParams, max_d2: f64, order: &[u32]) -> Vec<Pair> {
     let cos_min = params.max_normal_angle.map(f64::cos);
     let normals_ok = |sn: Option<DVec3>, tn: Option<DVec3>| match (cos_min, sn, tn) {
