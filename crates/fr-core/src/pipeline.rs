@@ -421,10 +421,11 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
     if basis.is_some() && params.mode == Mode::Seed {
         skipped.push(Skipped { stage: "basis_fit".into(), reason: "mode seed: landmarks + TPS only".into() });
     }
+    // The source landmarks without a given target position: the ones to search.
+    let to_search: Vec<SourceLandmark> = input.source_landmarks.iter().filter(|l| !given.contains_key(l.name.as_str())).cloned().collect();
     for pass in 0..passes {
         let aligned: Vec<DVec3> = source.positions.iter().map(|&p| target_from_source.apply(p)).collect();
         clock.start("landmarks");
-        let to_search: Vec<SourceLandmark> = input.source_landmarks.iter().filter(|l| !given.contains_key(l.name.as_str())).cloned().collect();
         let found = if to_search.is_empty() {
             if pass == 0 {
                 skipped.push(Skipped { stage: "landmark_search".into(), reason: "every source landmark has a given target position".into() });
@@ -462,7 +463,6 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
                         }
                     }
                 } else {
-                    let to_search: Vec<SourceLandmark> = input.source_landmarks.iter().filter(|l| !given.contains_key(l.name.as_str())).cloned().collect();
                     if !to_search.is_empty() {
                         clock.start("landmarks");
                         let aligned: Vec<DVec3> = rest.positions.iter().map(|&p| fit.target_from_source.apply(p)).collect();
