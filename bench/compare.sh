@@ -42,8 +42,8 @@ for g in icp tps raycast closest; do want $g && SEL="$SEL $g"; done
 if [[ -n "$SEL" ]]; then
   export EXTRA_ICP="--external fr=\"$K --threads {threads} icp {source} {target} --iters {iters} --max-dist {max_dist} --init {init}\""
   export EXTRA_TPS="--external fr=\"$K --threads {threads} tps {src_landmarks} {dst_landmarks} {points} --out {out}\" --external fr_f32=\"$K --threads {threads} tps {src_landmarks} {dst_landmarks} {points} --out {out}.f32.npy --f32 --compare-f64\""
-  export EXTRA_RAY="--external fr=\"$K --threads {threads} raycast {mesh} {origins} {directions} --both {both} --out {out}\""
-  export EXTRA_CLOSEST="--external fr=\"$K --threads {threads} closest {mesh} {query} --out {out}\""
+  export EXTRA_RAY="--external fr=\"$K --threads {threads} --repeat 4 raycast {mesh} {origins} {directions} --both {both} --out {out}\""
+  export EXTRA_CLOSEST="--external fr=\"$K --threads {threads} --repeat 4 closest {mesh} {query} --out {out}\""
   ARGS=()
   [[ "${QUICK:-0}" == 1 ]] && ARGS=(--quick)
   DATA="$DATA" RESULTS="$RES" ONLY="$SEL" "$PEERS/run_all.sh" "${ARGS[@]}"

@@ -45,29 +45,46 @@
 //!   Möller–Trumbore lacks this guarantee: its per-triangle edge tests use differently rounded
 //!   barycentrics, so rays along shared edges of a closed scan can fall through. Rays in the
 //!   plane of a triangle (edge-on) and degenerate triangles give no hit.
-//! - **Traversal**: depth-first, nearer child first, a fixed stack of deferred siblings with
-//!   their entry key; a node is skipped when its key exceeds the best found so far, and the
-//!   best shrinks as hits are found. Ray boxes use the slab test with `t` widened by a relative
-//!   `1e-15` (Ize, *Robust BVH ray traversal*, JCGT 2013).
+//! - **Tree**: the binary SAH tree is collapsed into an 8-wide one (each node's children are
+//!   the largest-area inner build nodes opened until there are eight), so a cast visits about
+//!   a third as many nodes, and each visit tests eight boxes in one pass over eight lanes.
+//! - **Traversal**: depth-first, nearest child first, a fixed stack of deferred children with
+//!   their parameter interval (rays: entry `t`; lines: `|t|` of the end nearest the origin);
+//!   a deferred child is skipped when it no longer meets the shrinking interval of the best
+//!   hit(s). The hit children's nodes and leaves are prefetched when they are found.
+//!   Ray–box: the slab test in `f32`, with per-ray constants that fold in a bound on its own
+//!   rounding (see [`RayPre::slabs`]), so that its interval always contains the exact one;
+//!   rays with a zero (or extreme) direction component use the `f64` slab test widened by a
+//!   relative `1e-15` (Ize, *Robust BVH ray traversal*, JCGT 2013). Leaves: an 8-lane `f32`
+//!   prefilter of the watertight test with an error margin ([`RayPre::candidates`]) drops the
+//!   triangles the line certainly misses (on a scan, all but ~1.5 of ~10 tested per cast);
+//!   the rest get the exact `f64` test.
 //! - **Batches** ([`Bvh::closest_points`], [`Bvh::line_hits`], …) of 2048 queries or more run in
-//!   Morton order of their query points (sorted internally, results scattered back to input
-//!   order), so that consecutive queries on a thread share cached nodes and triangles: 2–3×
-//!   faster for incoherent input, a few percent of overhead for coherent input.
+//!   Morton order of their query points (sorted internally, results written back to their
+//!   input positions), so that consecutive queries on a thread share cached nodes and
+//!   triangles: 2–3× faster for incoherent input. Queries are read 128 at a time before their
+//!   work starts, and batch casts interleave eight traversals per thread, one node or leaf of
+//!   each in turn, so that one cast's wait for memory overlaps the others' work. On x86-64
+//!   with AVX2 the batch casts run in an AVX2 build of the same code (8-lane box and
+//!   prefilter tests in one instruction each); the results are the same without it.
 //!
 //! # Layout and precision
 //!
-//! Nodes are 32 bytes: an `f32` box (rounded outward, then one more `f32` ulp outward, plus an
-//! absolute pad of `2⁻³³ ×` the largest coordinate magnitude), a child/first-triangle index
-//! and a triangle count. The two children of a node are siblings in one 64-byte-aligned pair,
-//! so testing both boxes touches one cache line. Triangle corners are copied in leaf order,
-//! contiguously, as `f64` (72 bytes per triangle, plus a 4-byte input index). Every result
-//! (points, distances, `t`, barycentrics) is computed in `f64` from the original coordinates;
-//! the `f32` boxes only decide which triangles to test, and because they strictly contain the
-//! `f64` triangles (and the slab test is widened) they never wrongly prune one.
+//! Nodes are 256 bytes, 64-byte aligned: eight child boxes in `f32`, side by side per axis
+//! (rounded outward, then one more `f32` ulp outward, plus an absolute pad of `2⁻³³ ×` the
+//! largest coordinate magnitude), each child's index and count. A leaf (≤ 8 triangles) has a
+//! 320-byte packet with its corners in `f32`, side by side, for the prefilter. Triangle corners
+//! are copied in leaf order, contiguously, as `f64` (72 bytes per triangle, plus a 4-byte input
+//! index): about 180 bytes per triangle in all. Every result (points, distances, `t`,
+//! barycentrics) is computed in `f64` from the original coordinates; the `f32` boxes and
+//! packets only decide which triangles to test, and since both tests are conservative (the
+//! boxes strictly contain the `f64` triangles, the slab intervals contain the exact ones, the
+//! prefilter drops a triangle only when the exact test would) they never wrongly prune one.
 //! Why pruning is exact for closest points: the computed closest point lies in the triangle's
-//! corner box ⊆ the node box, and IEEE rounding is monotone, so the computed box distance is
-//! never larger than the computed triangle distance. For rays the pad absorbs the rounding of
-//! the triangle test for origins within about 10⁵ scene sizes of the mesh.
+//! corner box ⊆ the node box, and IEEE rounding is monotone, so the computed box distance (in
+//! `f64` from the `f32` box) is never larger than the computed triangle distance. For rays the
+//! pad absorbs the rounding of the triangle test for origins within about 10⁵ scene sizes of
+//! the mesh.
 //!
 //! Indices: `triangle` in every result is the index into the `triangles` slice given to
 //! [`Bvh::new`]; barycentrics `(w0, w1, w2)` refer to its corners `a, b, c` and sum to 1 (up to
@@ -75,6 +92,10 @@
 
 // `!(x > 0.0)` and friends are deliberate: they are also true for NaN, which must be rejected.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
+// Lane loops index several arrays in step (the shape that vectorises).
+#![allow(clippy::needless_range_loop)]
+
+use std::mem::MaybeUninit;
 
 use glam::DVec3;
 use rayon::prelude::*;
@@ -87,8 +108,16 @@ pub const MAX_LEAF: usize = 8;
 const BINS: usize = 16;
 /// Depth from which the build uses median splits (bounds the depth to ≤ 62).
 const SAH_MAX_DEPTH: usize = 32;
-/// Traversal stack entries (deferred siblings); must exceed the tree depth.
-const STACK: usize = 64;
+/// Children per node.
+const WIDTH: usize = 8;
+/// `count` of an unused child slot.
+const EMPTY: u32 = u32::MAX;
+/// Deepest tree the traversal stack allows (the tree is no deeper than the binary build tree, ≤ 62).
+const MAX_DEPTH: usize = 64;
+/// Traversal stack entries (deferred children): each node visit defers at most `WIDTH − 1`.
+const STACK: usize = (WIDTH - 1) * MAX_DEPTH + 1;
+/// Unit roundoff of `f32`.
+const U32: f64 = 1.0 / 16_777_216.0;
 /// Subtrees with more triangles than this are built in parallel.
 const PAR_BUILD: usize = 4096;
 /// Relative cost of a traversal step (two box tests) against one triangle test, for the SAH.
@@ -126,29 +155,87 @@ pub struct RayHit {
     pub barycentric: DVec3,
 }
 
-/// A node: `f32` box rounded outward (`bb[0]` min corner, `bb[1]` max corner). Interior
-/// (`count == 0`): the children are the node pair `index`. Leaf: triangles
-/// `index .. index + count` in leaf order.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-#[repr(C)]
+/// An 8-wide node: the boxes of up to eight children side by side, per axis (`lo[axis][k]`,
+/// `hi[axis][k]`, `f32` rounded outward), so that one pass over eight lanes tests them all.
+/// Child `k` is an inner node (`count[k] == 0`: node `index[k]`), a leaf (triangles from slot
+/// `index[k]` in leaf order; `count[k] = packet << 4 | triangles`) or unused (`count[k] == EMPTY`, box inverted: it never hits).
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[repr(C, align(64))]
 struct Node {
-    bb: [[f32; 3]; 2],
+    lo: [[f32; WIDTH]; 3],
+    hi: [[f32; WIDTH]; 3],
+    index: [u32; WIDTH],
+    count: [u32; WIDTH],
+}
+
+const _: () = assert!(std::mem::size_of::<Node>() == 256);
+
+impl Node {
+    const UNUSED: Node = Node { lo: [[f32::INFINITY; WIDTH]; 3], hi: [[f32::NEG_INFINITY; WIDTH]; 3], index: [0; WIDTH], count: [EMPTY; WIDTH] };
+
+    #[inline(always)]
+    fn child(&self, k: usize) -> Child {
+        Child { index: self.index[k], count: self.count[k] }
+    }
+}
+
+/// The triangles of one leaf: their slots `start .. start + count` in leaf order, and their
+/// corners in `f32` (rounded to nearest), side by side (`v[corner][axis][lane]`), for the
+/// ray casts' prefilter ([`RayPre::candidates`]). Unused lanes are zero.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[repr(C, align(64))]
+struct Packet {
+    v: [[[f32; WIDTH]; 3]; 3],
+    start: u32,
+    count: u32,
+}
+
+const _: () = assert!(MAX_LEAF <= WIDTH && MAX_LEAF < 16 && std::mem::size_of::<Packet>() == 320);
+
+/// A child reference, as in [`Node`]: inner node `index` (`count == 0`) or a leaf (triangles
+/// from slot `index`, `count = packet << 4 | triangles`).
+#[derive(Debug, Clone, Copy)]
+struct Child {
     index: u32,
     count: u32,
 }
 
-/// Two sibling nodes on one cache line.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-#[repr(C, align(64))]
-struct NodePair([Node; 2]);
+impl Child {
+    const ROOT: Child = Child { index: 0, count: 0 };
 
-const _: () = assert!(std::mem::size_of::<Node>() == 32 && std::mem::size_of::<NodePair>() == 64);
+    /// A leaf's encoded `count` (`triangles` in 1..=8, fits since `MAX_LEAF < 16`).
+    fn leaf_count(packet: usize, triangles: usize) -> u32 {
+        assert!(packet < 1 << 28, "Bvh::new: too many leaves");
+        ((packet as u32) << 4) | triangles as u32
+    }
+
+    #[inline(always)]
+    fn is_leaf(self) -> bool {
+        self.count != 0
+    }
+
+    /// A leaf's triangle slots.
+    #[inline(always)]
+    fn slots(self) -> std::ops::Range<usize> {
+        self.index as usize..self.index as usize + (self.count & 15) as usize
+    }
+
+    /// A leaf's packet.
+    #[inline(always)]
+    fn packet(self) -> usize {
+        (self.count >> 4) as usize
+    }
+}
 
 /// BVH over a triangle soup; owns a copy of the corners, in leaf order. See the module docs.
 #[derive(Clone)]
 pub struct Bvh {
-    /// Node pairs; the root is node 0 (slot 0 of pair 0, slot 1 unused).
-    pairs: Vec<NodePair>,
+    /// 8-wide nodes; the root is node 0.
+    nodes: Vec<Node>,
+    /// Per axis, an upper bound on `|coordinate|` over every node box (for the `f32` slab test).
+    coord_max: [f64; 3],
+    /// One packet per leaf (a leaf child's `index`).
+    packets: Vec<Packet>,
     /// Triangle corners in leaf order.
     tris: Vec<[DVec3; 3]>,
     /// Input index of each triangle in leaf order.
@@ -159,7 +246,7 @@ pub struct Bvh {
 
 impl std::fmt::Debug for Bvh {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Bvh").field("triangles", &self.tris.len()).field("node_pairs", &self.pairs.len()).field("bounds", &self.bounds).finish()
+        f.debug_struct("Bvh").field("triangles", &self.tris.len()).field("nodes", &self.nodes.len()).field("bounds", &self.bounds).finish()
     }
 }
 
@@ -364,28 +451,57 @@ fn f32_up(x: f64) -> f32 {
     f.next_up()
 }
 
-fn make_node(lo: DVec3, hi: DVec3, pad: f64, index: u32, count: u32) -> Node {
-    let lo = lo - DVec3::splat(pad);
-    let hi = hi + DVec3::splat(pad);
-    Node { bb: [[f32_down(lo.x), f32_down(lo.y), f32_down(lo.z)], [f32_up(hi.x), f32_up(hi.y), f32_up(hi.z)]], index, count }
-}
-
-/// Writes `b` into node `slot`, allocating child pairs depth-first. Returns the subtree depth.
-fn flatten(b: &BNode, slot: usize, pairs: &mut Vec<NodePair>, pad: f64) -> usize {
-    match b {
-        BNode::Leaf { lo, hi, start, count } => {
-            pairs[slot / 2].0[slot % 2] = make_node(*lo, *hi, pad, *start as u32, *count as u32);
-            0
-        }
-        BNode::Inner { lo, hi, kids } => {
-            let p = pairs.len();
-            pairs.push(NodePair::default());
-            pairs[slot / 2].0[slot % 2] = make_node(*lo, *hi, pad, p as u32, 0);
-            let d0 = flatten(&kids[0], 2 * p, pairs, pad);
-            let d1 = flatten(&kids[1], 2 * p + 1, pairs, pad);
-            1 + d0.max(d1)
+impl BNode {
+    fn bounds(&self) -> (DVec3, DVec3) {
+        match self {
+            BNode::Leaf { lo, hi, .. } | BNode::Inner { lo, hi, .. } => (*lo, *hi),
         }
     }
+}
+
+/// Writes the node of `kids` (subtrees of the build tree) at `slot` and its descendants after
+/// it, depth-first; returns the depth below `slot`. The inner build node of largest surface
+/// area among the kids is opened into its two children until there are [`WIDTH`] kids or only
+/// leaves (the usual collapse of a binary SAH tree into a wide one).
+fn flatten(mut kids: Vec<&BNode>, slot: usize, nodes: &mut Vec<Node>, packets: &mut Vec<Packet>, pad: f64) -> usize {
+    while kids.len() < WIDTH {
+        let open = kids
+            .iter()
+            .enumerate()
+            .filter(|(_, k)| matches!(k, BNode::Inner { .. }))
+            .map(|(i, k)| (i, k.bounds()))
+            .max_by(|(i, (la, ha)), (j, (lb, hb))| half_area(*la, *ha).total_cmp(&half_area(*lb, *hb)).then(j.cmp(i)))
+            .map(|(i, _)| i);
+        let Some(i) = open else { break };
+        let BNode::Inner { kids: grand, .. } = kids[i] else { unreachable!() };
+        kids.splice(i..=i, [&grand[0], &grand[1]]);
+    }
+    let mut node = Node::UNUSED;
+    let mut depth = 0;
+    for (k, kid) in kids.iter().enumerate() {
+        let (lo, hi) = kid.bounds();
+        let (lo, hi) = (lo - DVec3::splat(pad), hi + DVec3::splat(pad));
+        for a in 0..3 {
+            node.lo[a][k] = f32_down(lo[a]);
+            node.hi[a][k] = f32_up(hi[a]);
+        }
+        match kid {
+            BNode::Leaf { start, count, .. } => {
+                node.index[k] = *start as u32;
+                node.count[k] = Child::leaf_count(packets.len(), *count);
+                packets.push(Packet { v: [[[0.0; WIDTH]; 3]; 3], start: *start as u32, count: *count as u32 });
+            }
+            BNode::Inner { kids: grand, .. } => {
+                let c = nodes.len();
+                nodes.push(Node::UNUSED);
+                node.index[k] = c as u32;
+                node.count[k] = 0;
+                depth = depth.max(1 + flatten(vec![&grand[0], &grand[1]], c, nodes, packets, pad));
+            }
+        }
+    }
+    nodes[slot] = node;
+    depth
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -499,15 +615,28 @@ fn edge_fn(px: f64, py: f64, qx: f64, qy: f64) -> f64 {
     qx.mul_add(py, -p1) - qy.mul_add(px, -p2)
 }
 
-/// A ray prepared for the watertight test and the slab test.
+/// A ray prepared for the watertight test and the slab tests.
 #[derive(Clone, Copy)]
 struct RayPre {
     org: DVec3,
-    /// Origin and inverse direction per axis, for the slab test.
+    /// Origin and inverse direction per axis, for the `f64` slab test.
     o: [f64; 3],
     inv: [f64; 3],
-    /// Per axis: which box corner (0 min, 1 max) the ray enters that slab through.
-    near: [usize; 3],
+    /// Per axis: whether the ray enters that slab through the box's max side (`dir < 0`).
+    near_hi: [bool; 3],
+    /// The `f32` slab test applies (see [`RayPre::slabs`]); else the `f64` one does.
+    fast: bool,
+    /// `f32` slab test, per axis: `t = plane · inv32 − c`, with `c = cn` for the entry plane and
+    /// `c = cf` for the exit plane.
+    inv32: [f32; 3],
+    cn: [f32; 3],
+    cf: [f32; 3],
+    /// Triangle prefilter ([`RayPre::candidates`]): origin and shear in `f32`, and the bound
+    /// `e` on the error of the sheared `f32` coordinates.
+    o32: [f32; 3],
+    sx32: f32,
+    sy32: f32,
+    e32: f32,
     kx: usize,
     ky: usize,
     kz: usize,
@@ -517,7 +646,8 @@ struct RayPre {
 }
 
 impl RayPre {
-    fn new(org: DVec3, dir: DVec3) -> RayPre {
+    /// `coord_max`: per axis, a bound on `|coordinate|` of every box the ray will be tested on.
+    fn new(org: DVec3, dir: DVec3, coord_max: [f64; 3]) -> RayPre {
         let ad = dir.abs();
         let kz = if ad.x >= ad.y && ad.x >= ad.z {
             0
@@ -532,17 +662,44 @@ impl RayPre {
             std::mem::swap(&mut kx, &mut ky);
         }
         let inv = (DVec3::ONE / dir).to_array();
+        let o = org.to_array();
+        // The f32 test's constants (see `slabs` for the error bound); only for directions with
+        // no zero component and constants that stay far from f32 overflow.
+        let mut fast = true;
+        let (mut inv32, mut cn, mut cf) = ([0f32; 3], [0f32; 3], [0f32; 3]);
+        for k in 0..3 {
+            let oi = o[k] * inv[k];
+            // (+1e-30: products and constants far below f32's normal range round absolutely.)
+            let e = 4.0 * U32 * (coord_max[k] + o[k].abs()) * inv[k].abs() + 1e-30;
+            let limit = 1e36;
+            fast &= inv[k].abs() > 1e-30 && inv[k].abs() * (coord_max[k] + 1.0) < limit && oi.abs() + e < limit;
+            inv32[k] = inv[k] as f32;
+            cn[k] = (oi + e) as f32;
+            cf[k] = (oi - e) as f32;
+        }
+        // |v|, |o|, |v − o| ≤ m on every axis for every corner.
+        let m = (0..3).map(|k| coord_max[k] + o[k].abs()).fold(0.0, f64::max);
+        let sx = dir[kx] / dir[kz];
+        let sy = dir[ky] / dir[kz];
         RayPre {
             org,
-            o: org.to_array(),
+            o,
             inv,
+            o32: o.map(|v| v as f32),
+            sx32: sx as f32,
+            sy32: sy as f32,
+            e32: f32_up(10.0 * U32 * m),
             // Sign bit, not `< 0`: a −0 component has inverse −∞ and enters through the max side.
-            near: inv.map(|v| v.is_sign_negative() as usize),
+            near_hi: inv.map(|v| v.is_sign_negative()),
+            fast,
+            inv32,
+            cn,
+            cf,
             kx,
             ky,
             kz,
-            sx: dir[kx] / dir[kz],
-            sy: dir[ky] / dir[kz],
+            sx,
+            sy,
             sz: 1.0 / dir[kz],
         }
     }
@@ -576,22 +733,89 @@ impl RayPre {
         Some((t, u, v, w, inv_det))
     }
 
-    /// Parameter interval of the line inside the node's box, intersected with `[lower, upper]`
-    /// and widened (Ize 2013); `near > far` when it misses. An axis whose slab test is 0·∞
-    /// (origin on a slab plane of a ray parallel to it) gives NaN and is ignored: the compare-
-    /// selects below keep the running value. Conservative either way.
+    /// The lanes of a leaf's packet whose triangle the exact test ([`RayPre::triangle`]) may
+    /// hit: a superset of them, as a bit mask. A lane is left out only when, in `f32`, one edge
+    /// function is certainly negative and another certainly positive (the line passes outside
+    /// the triangle), which the exact test rejects too.
+    ///
+    /// Error bound: with `m` bounding `|v|`, `|o|` and `|v − o|` per axis and `u = 2⁻²⁴`, each
+    /// sheared `f32` coordinate `X̃ = fl(fl(ṽx − õx) − s̃x·fl(ṽz − õz))` is within `8.1u·m` of
+    /// the exact one (`|sx|, |sy| ≤ 1`); `e = 10u·m`. An edge function `Xb·Yc − Yb·Xc` is then
+    /// within `4eR + 2e² + 4.02u·R²` of the exact one, `R` the largest `|X̃|, |Ỹ|` of the
+    /// triangle; that times 1.25 (which also covers the `f64` test's own rounding, ~10⁻⁹ of it)
+    /// is the margin `E`. NaN or ∞ anywhere keeps the lane.
     #[inline(always)]
-    fn slab(&self, n: &Node, lower: f64, upper: f64) -> (f64, f64) {
-        let mut near = lower;
-        let mut far = upper;
-        for k in 0..3 {
-            let s = self.near[k] & 1;
-            let t0 = (n.bb[s][k] as f64 - self.o[k]) * self.inv[k];
-            let t1 = (n.bb[s ^ 1][k] as f64 - self.o[k]) * self.inv[k];
-            near = if t0 > near { t0 } else { near };
-            far = if t1 < far { t1 } else { far };
+    fn candidates(&self, p: &Packet) -> u32 {
+        let (kx, ky, kz) = (self.kx, self.ky, self.kz);
+        let (ox, oy, oz) = (self.o32[kx], self.o32[ky], self.o32[kz]);
+        let (sx, sy, e) = (self.sx32, self.sy32, self.e32);
+        let mut xs = [[0f32; WIDTH]; 3];
+        let mut ys = [[0f32; WIDTH]; 3];
+        for c in 0..3 {
+            for l in 0..WIDTH {
+                let dz = p.v[c][kz][l] - oz;
+                xs[c][l] = (p.v[c][kx][l] - ox) - sx * dz;
+                ys[c][l] = (p.v[c][ky][l] - oy) - sy * dz;
+            }
         }
-        (near - near.abs() * SLAB_WIDEN, far + far.abs() * SLAB_WIDEN)
+        let mut mask = 0u32;
+        for l in 0..WIDTH {
+            let (ax, ay, bx, by, cx, cy) = (xs[0][l], ys[0][l], xs[1][l], ys[1][l], xs[2][l], ys[2][l]);
+            let r = ax.abs().max(ay.abs()).max(bx.abs()).max(by.abs()).max(cx.abs()).max(cy.abs());
+            let big = 1.25 * (r * (4.0 * e + 4.02 * U32 as f32 * r) + 2.0 * e * e);
+            let u = cx * by - cy * bx;
+            let v = ax * cy - ay * cx;
+            let w = bx * ay - by * ax;
+            let neg = u < -big || v < -big || w < -big;
+            let pos = u > big || v > big || w > big;
+            mask |= (!(neg && pos) as u32) << l;
+        }
+        mask & ((1u32 << p.count) - 1)
+    }
+
+    /// Parameter intervals `[a, b]` of the line inside each child box of `n`, intersected with
+    /// `[lower, upper]`; `a > b` when it misses (always for unused slots). Conservative: the
+    /// interval contains the exact (real-number) one of the ray and the box.
+    ///
+    /// `f32` test (`fast`): `t = plane · inv32 − c` per axis, where the constants `c` of the entry
+    /// and exit planes are `o/d ± E` with `E = 4u (coord_max + |o|) / |d|`, `u = 2⁻²⁴`. The
+    /// computed `t` differs from `(plane − o)/d` by at most `3.1u (|plane/d| + |o/d|) < E` (the
+    /// `f32` rounding of `1/d`, of the product, of the constant and of the difference), so the
+    /// entry `t` is never above the exact one and the exit `t` never below.
+    /// `f64` test (a zero direction component, or constants near `f32` overflow): the slab test
+    /// in `f64`, widened (Ize 2013), then rounded outward to `f32`. An axis whose slab test is
+    /// 0·∞ (origin on a slab plane of a ray parallel to it) gives NaN and is ignored: the
+    /// compare-selects keep the running value.
+    #[inline(always)]
+    fn slabs(&self, n: &Node, lower: f32, upper: f32) -> ([f32; WIDTH], [f32; WIDTH]) {
+        let mut near = [lower; WIDTH];
+        let mut far = [upper; WIDTH];
+        if self.fast {
+            for k in 0..3 {
+                let (pn, pf) = if self.near_hi[k] { (&n.hi[k], &n.lo[k]) } else { (&n.lo[k], &n.hi[k]) };
+                let (inv, cn, cf) = (self.inv32[k], self.cn[k], self.cf[k]);
+                for l in 0..WIDTH {
+                    let t0 = pn[l] * inv - cn;
+                    let t1 = pf[l] * inv - cf;
+                    near[l] = if t0 > near[l] { t0 } else { near[l] };
+                    far[l] = if t1 < far[l] { t1 } else { far[l] };
+                }
+            }
+            return (near, far);
+        }
+        for l in 0..WIDTH {
+            let (mut a, mut b) = (lower as f64, upper as f64);
+            for k in 0..3 {
+                let (pn, pf) = if self.near_hi[k] { (n.hi[k][l], n.lo[k][l]) } else { (n.lo[k][l], n.hi[k][l]) };
+                let t0 = (pn as f64 - self.o[k]) * self.inv[k];
+                let t1 = (pf as f64 - self.o[k]) * self.inv[k];
+                a = if t0 > a { t0 } else { a };
+                b = if t1 < b { t1 } else { b };
+            }
+            near[l] = f32_down(a - a.abs() * SLAB_WIDEN);
+            far[l] = f32_up(b + b.abs() * SLAB_WIDEN);
+        }
+        (near, far)
     }
 }
 
@@ -599,24 +823,60 @@ impl RayPre {
 /// `1/(U+V+W)` of [`RayPre::triangle`].
 type Candidate = (usize, f64, f64, f64, f64, f64);
 
-/// `|t|` of the end of `[a, b]` nearest to 0 (0 when the interval contains it): how near a box
-/// that a line crosses over `[a, b]` comes to the line's origin.
+/// Squared distance from `p` to each child box of `n` (0 inside; +∞ for unused slots).
 #[inline(always)]
-fn nearest_abs_t(a: f64, b: f64) -> f64 {
-    if a > 0.0 {
-        a
-    } else if b < 0.0 {
-        -b
-    } else {
-        0.0
+fn box_dist2(n: &Node, p: [f64; 3]) -> [f64; WIDTH] {
+    let mut d2 = [0.0; WIDTH];
+    for k in 0..3 {
+        for l in 0..WIDTH {
+            let a = n.lo[k][l] as f64 - p[k];
+            let b = p[k] - n.hi[k][l] as f64;
+            let d = if a > b { a } else { b };
+            let d = if d > 0.0 { d } else { 0.0 };
+            d2[l] += d * d;
+        }
     }
+    d2
 }
 
-/// Squared distance from `p` to the node's box (0 inside).
+/// Asks for the cache lines of `bytes` bytes from `p` (a hint: no effect on results; a no-op
+/// off x86-64).
 #[inline(always)]
-fn box_dist2(n: &Node, p: DVec3) -> f64 {
-    let [lo, hi] = n.bb.map(|c| DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64));
-    (lo - p).max(p - hi).max(DVec3::ZERO).length_squared()
+fn prefetch<T>(p: *const T, bytes: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+        let p = p as *const i8;
+        for off in (0..bytes).step_by(64) {
+            // SAFETY: a prefetch never faults, whatever the address.
+            #[allow(unused_unsafe)]
+            unsafe {
+                _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(off))
+            };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (p, bytes);
+}
+
+/// The lanes of `mask` sorted by ascending `key` (ties: lower lane first), and how many.
+#[inline(always)]
+fn sorted_lanes<T: PartialOrd + Copy>(mask: u32, key: &[T; WIDTH]) -> ([usize; WIDTH], usize) {
+    let mut lanes = [0usize; WIDTH];
+    let mut m = 0;
+    let mut bits = mask;
+    while bits != 0 {
+        let l = bits.trailing_zeros() as usize;
+        bits &= bits - 1;
+        let mut j = m;
+        while j > 0 && key[lanes[j - 1]] > key[l] {
+            lanes[j] = lanes[j - 1];
+            j -= 1;
+        }
+        lanes[j] = l;
+        m += 1;
+    }
+    (lanes, m)
 }
 
 /// Spreads the low 21 bits of `x` to every third bit.
@@ -630,51 +890,114 @@ fn spread3(x: u64) -> u64 {
     (x | x << 2) & 0x1249_2492_4924_9249
 }
 
-/// Morton (Z-order) key of `p` in a 2²¹-cell grid over `bounds` (NaN maps to cell 0).
+/// Cells per axis of the Morton grid: `2^MORTON_BITS`.
+const MORTON_BITS: u32 = 10;
+
+/// Morton (Z-order) key of `p` in a grid of `2^MORTON_BITS` cells per axis over `bounds` (NaN
+/// maps to cell 0): `3 · MORTON_BITS` bits.
 #[inline]
 fn morton_key(p: DVec3, bounds: &Aabb, scale: DVec3) -> u64 {
-    let cells = ((1u64 << 21) - 1) as f64;
+    let cells = ((1u64 << MORTON_BITS) - 1) as f64;
     let c = ((p - bounds.min) * scale).clamp(DVec3::ZERO, DVec3::splat(cells));
     spread3(c.x as u64) | spread3(c.y as u64) << 1 | spread3(c.z as u64) << 2
 }
 
 /// Indices `0..n` sorted by the Morton key of `points(i)` within `bounds` (ties by index), so
 /// that consecutive entries are spatially close: a query order that shares cached tree nodes.
+/// (A 1024³ grid: finer than the spacing of any batch that fits in memory, for this purpose.)
 pub fn morton_order(n: usize, points: impl Fn(usize) -> DVec3 + Sync, bounds: Aabb) -> Vec<u32> {
     assert!(n <= u32::MAX as usize, "morton_order: too many points");
     let size = bounds.size();
-    let cells = ((1u64 << 21) - 1) as f64;
+    let cells = ((1u64 << MORTON_BITS) - 1) as f64;
     let scale = DVec3::select(size.cmpgt(DVec3::ZERO), DVec3::splat(cells) / size, DVec3::ZERO);
-    let mut keys: Vec<(u64, u32)> = (0..n).into_par_iter().with_min_len(1024).map(|i| (morton_key(points(i), &bounds, scale), i as u32)).collect();
+    // Key and index in one u64 (30 + 32 bits): sorting it sorts by key, then index.
+    let mut keys: Vec<u64> = (0..n).into_par_iter().with_min_len(1024).map(|i| morton_key(points(i), &bounds, scale) << 32 | i as u64).collect();
     keys.par_sort_unstable();
-    keys.into_iter().map(|k| k.1).collect()
+    keys.into_iter().map(|k| k as u32).collect()
 }
 
-/// Runs `f(i)` for every `i` of `order` (a permutation of `0..n`) in parallel, in that order,
-/// and returns the results by index `i`.
-pub(crate) fn run_in_order<T: Send + Sync + Copy>(order: &[u32], f: impl Fn(usize) -> Option<T> + Sync) -> Vec<Option<T>> {
-    let sorted: Vec<Option<T>> = order.par_iter().with_min_len(64).map(|&i| f(i as usize)).collect();
-    let mut out = vec![None; order.len()];
-    for (&i, r) in order.iter().zip(sorted) {
-        out[i as usize] = r;
+/// Queries gathered at a time by [`run_in_order`].
+const GATHER: usize = 128;
+
+/// Runs `f(i, gather(i))` for every `i` of `order` (a permutation of `0..n`) in parallel, in
+/// that order, and returns the results by index `i` (see [`run_blocks`]).
+pub(crate) fn run_in_order<Q: Copy + Send, T: Send + Sync + Copy>(
+    order: &[u32],
+    gather: impl Fn(usize) -> Q + Sync,
+    f: impl Fn(usize, Q) -> Option<T> + Sync,
+) -> Vec<Option<T>> {
+    run_blocks(order, gather, |qs, rs| {
+        for (r, &(i, q)) in rs.iter_mut().zip(qs) {
+            *r = f(i, q);
+        }
+    })
+}
+
+/// Runs the queries `i` of `order` (a permutation of `0..n`) in parallel, in that order, in
+/// blocks of [`GATHER`]: `gather(i)` reads a query's inputs, for a whole block before any of
+/// its work (so that the scattered reads overlap instead of each stalling its query), then
+/// `block(queries, results)` gets the block's `(i, inputs)` and fills their results (given
+/// `None`), which go straight to their place `i` of the output. Panics if `order` is not a
+/// permutation.
+pub(crate) fn run_blocks<Q: Copy + Send, T: Send + Sync + Copy>(
+    order: &[u32],
+    gather: impl Fn(usize) -> Q + Sync,
+    block: impl Fn(&[(usize, Q)], &mut [Option<T>]) + Sync,
+) -> Vec<Option<T>> {
+    let n = order.len();
+    let mut seen = vec![false; n];
+    for &i in order {
+        assert!((i as usize) < n && !std::mem::replace(&mut seen[i as usize], true), "run_blocks: order is not a permutation");
     }
+    drop(seen);
+    let mut out: Vec<Option<T>> = vec![None; n];
+    let dst = SharedOut(out.as_mut_ptr());
+    order.par_chunks(GATHER).for_each_init(
+        || (Vec::with_capacity(GATHER), Vec::with_capacity(GATHER)),
+        |(qs, rs): &mut (Vec<(usize, Q)>, Vec<Option<T>>), b| {
+            qs.clear();
+            qs.extend(b.iter().map(|&i| (i as usize, gather(i as usize))));
+            rs.clear();
+            rs.resize(qs.len(), None);
+            block(qs, rs);
+            for (&(i, _), &r) in qs.iter().zip(rs.iter()) {
+                // SAFETY: `i < n`, and `order` is a permutation, so no other block writes `i`;
+                // `out` outlives the loop and is not read during it; `T: Copy` needs no drop.
+                unsafe { dst.at(i).write(r) };
+            }
+        },
+    );
     out
 }
 
-/// Runs `f(i)` for `i in 0..n` in parallel and returns the results in index order. With
-/// `points` (one per query, `n` of them) and a large batch, the queries run in Morton order of
-/// their points within `bounds`, so that consecutive queries on a thread touch the same nodes
-/// and triangles (2–3× faster for incoherent input); each result is unchanged by the order.
-pub(crate) fn run_batch<T: Send + Sync + Copy>(
+/// The output of [`run_blocks`], written at disjoint indices from several threads.
+struct SharedOut<T>(*mut T);
+
+// SAFETY: only used by `run_blocks`, whose writes go to distinct elements.
+unsafe impl<T: Send> Send for SharedOut<T> {}
+unsafe impl<T: Send> Sync for SharedOut<T> {}
+
+impl<T> SharedOut<T> {
+    /// Element `i` (a method, so that closures capture the whole wrapper, not its pointer).
+    fn at(&self, i: usize) -> *mut T {
+        self.0.wrapping_add(i)
+    }
+}
+
+/// [`run_blocks`] for queries `0..n`. With `points` (one per query) and a large batch, the
+/// queries run in Morton order of their points within `bounds`, so that consecutive queries
+/// on a thread touch the same nodes and triangles (2–3× faster for incoherent input); each
+/// result is unchanged by the order.
+pub(crate) fn run_batch<Q: Copy + Send, T: Send + Sync + Copy>(
     n: usize,
     points: impl Fn(usize) -> DVec3 + Sync,
     bounds: Aabb,
-    f: impl Fn(usize) -> Option<T> + Sync,
+    gather: impl Fn(usize) -> Q + Sync,
+    block: impl Fn(&[(usize, Q)], &mut [Option<T>]) + Sync,
 ) -> Vec<Option<T>> {
-    if n < BATCH_SORT_MIN || n > u32::MAX as usize {
-        return (0..n).into_par_iter().with_min_len(64).map(&f).collect();
-    }
-    run_in_order(&morton_order(n, points, bounds), f)
+    assert!(n < u32::MAX as usize, "run_batch: too many queries");
+    let order = if n < BATCH_SORT_MIN { (0..n as u32).collect() } else { morton_order(n, points, bounds) };
+    run_blocks(&order, gather, block)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -698,7 +1021,7 @@ impl Bvh {
             }
         }
         if corners.is_empty() {
-            return Bvh { pairs: Vec::new(), tris: Vec::new(), ids: Vec::new(), bounds: Aabb::EMPTY };
+            return Bvh { nodes: Vec::new(), coord_max: [0.0; 3], packets: Vec::new(), tris: Vec::new(), ids: Vec::new(), bounds: Aabb::EMPTY };
         }
         let prims: Vec<Prim> =
             corners.par_iter().with_min_len(4096).map(|&[a, b, c]| Prim { lo: a.min(b).min(c), hi: a.max(b).max(c), c: (a + b + c) / 3.0 }).collect();
@@ -711,15 +1034,27 @@ impl Bvh {
 
         let mut idx: Vec<u32> = (0..prims.len() as u32).collect();
         let root = build_rec(&prims, &mut idx, 0, 0);
-        let mut pairs = Vec::with_capacity(prims.len() / MAX_LEAF + 1);
-        pairs.push(NodePair::default());
-        let depth = flatten(&root, 0, &mut pairs, pad);
-        assert!(depth < STACK, "Bvh::new: tree depth {depth} exceeds the traversal stack");
+        let mut nodes = Vec::with_capacity(prims.len() / (2 * MAX_LEAF) + 1);
+        nodes.push(Node::UNUSED);
+        let mut packets = Vec::with_capacity(prims.len() / 4 + 1);
+        let depth = flatten(vec![&root], 0, &mut nodes, &mut packets, pad);
+        assert!(depth < MAX_DEPTH, "Bvh::new: tree depth {depth} exceeds the traversal stack");
         drop(root);
+        // Every box lies within the bounds padded by `pad` and rounded outward by two f32 ulps.
+        let coord_max = [0, 1, 2].map(|k| (bounds.min[k].abs().max(bounds.max[k].abs()) + pad) * (1.0 + 1e-6));
 
-        let tris = idx.iter().map(|&k| corners[k as usize]).collect();
+        let tris: Vec<[DVec3; 3]> = idx.iter().map(|&k| corners[k as usize]).collect();
         let ids = idx.iter().map(|&k| orig[k as usize]).collect();
-        Bvh { pairs, tris, ids, bounds }
+        for p in &mut packets {
+            for (l, tri) in tris[p.start as usize..(p.start + p.count) as usize].iter().enumerate() {
+                for (c, v) in tri.iter().enumerate() {
+                    for a in 0..3 {
+                        p.v[c][a][l] = v[a] as f32;
+                    }
+                }
+            }
+        }
+        Bvh { nodes, coord_max, packets, tris, ids, bounds }
     }
 
     /// Builds the BVH over a mesh's triangles.
@@ -742,11 +1077,6 @@ impl Bvh {
         self.bounds
     }
 
-    #[inline(always)]
-    fn node(&self, i: u32) -> &Node {
-        &self.pairs[(i >> 1) as usize].0[(i & 1) as usize]
-    }
-
     /// The hit record of a cast's best candidate; `sign` −1 turns the `t` of a backward hit
     /// (found along `dir`) into one along `−dir`.
     #[inline]
@@ -767,17 +1097,30 @@ impl Bvh {
         let mut best_tri = u32::MAX; // sentinel: nothing yet (ties with the limit accepted)
         let mut best_q = DVec3::ZERO;
         let mut best_w = DVec3::ZERO;
-        let mut stack = [(0u32, 0.0f64); STACK];
+        let pa = p.to_array();
+        // Deferred children and their box distance; entries `..sp` are initialised.
+        let mut stack = [MaybeUninit::<(Child, f64)>::uninit(); STACK];
         let mut sp = 0usize;
-        let mut node = 0u32;
-        if box_dist2(self.node(0), p) > best_d2 {
-            return None;
-        }
+        let mut cur = Child::ROOT;
         loop {
-            let nd = self.node(node);
-            if nd.count > 0 {
-                let start = nd.index as usize;
-                for i in start..start + nd.count as usize {
+            if !cur.is_leaf() {
+                let n = &self.nodes[cur.index as usize];
+                let d2 = box_dist2(n, pa);
+                let mut mask = 0u32;
+                for l in 0..WIDTH {
+                    mask |= ((d2[l] <= best_d2 && n.count[l] != EMPTY) as u32) << l;
+                }
+                if mask != 0 {
+                    let (lanes, m) = sorted_lanes(mask, &d2);
+                    for &l in lanes[1..m].iter().rev() {
+                        stack[sp].write((n.child(l), d2[l]));
+                        sp += 1;
+                    }
+                    cur = n.child(lanes[0]);
+                    continue;
+                }
+            } else {
+                for i in cur.slots() {
                     let [a, b, c] = self.tris[i];
                     let (q, w) = closest_point_on_triangle(p, a, b, c);
                     let d2 = (p - q).length_squared();
@@ -789,28 +1132,16 @@ impl Bvh {
                         best_w = w;
                     }
                 }
-            } else {
-                let c0 = nd.index * 2;
-                let d0 = box_dist2(self.node(c0), p);
-                let d1 = box_dist2(self.node(c0 + 1), p);
-                let (near, dn, far, df) = if d1 < d0 { (c0 + 1, d1, c0, d0) } else { (c0, d0, c0 + 1, d1) };
-                if dn <= best_d2 {
-                    if df <= best_d2 {
-                        stack[sp] = (far, df);
-                        sp += 1;
-                    }
-                    node = near;
-                    continue;
-                }
             }
             loop {
                 if sp == 0 {
                     return (best_tri != u32::MAX).then(|| ClosestPoint { point: best_q, triangle: best_tri, barycentric: best_w, distance: best_d2.sqrt() });
                 }
                 sp -= 1;
-                let (n, d) = stack[sp];
+                // SAFETY: entries below the old `sp` were written above.
+                let (c, d) = unsafe { stack[sp].assume_init() };
                 if d <= best_d2 {
-                    node = n;
+                    cur = c;
                     break;
                 }
             }
@@ -820,7 +1151,17 @@ impl Bvh {
     /// [`Bvh::closest_point`] for every query, in parallel (rayon), order preserved (large
     /// batches are processed in Morton order internally; results are identical).
     pub fn closest_points(&self, ps: &[DVec3], max_dist_abs: f64) -> Vec<Option<ClosestPoint>> {
-        run_batch(ps.len(), |i| ps[i], self.bounds, |i| self.closest_point(ps[i], max_dist_abs))
+        run_batch(
+            ps.len(),
+            |i| ps[i],
+            self.bounds,
+            |i| ps[i],
+            |qs, rs| {
+                for (r, &(_, p)) in rs.iter_mut().zip(qs) {
+                    *r = self.closest_point(p, max_dist_abs);
+                }
+            },
+        )
     }
 
     /// First hit along `origin + t·dir` for `t ∈ [t_min, t_max]` (inclusive; `dir` need not be
@@ -848,7 +1189,21 @@ impl Bvh {
     /// results are identical). Panics if the slices differ in length.
     pub fn ray_hits(&self, origins: &[DVec3], dirs: &[DVec3], t_min: f64, t_max: f64) -> Vec<Option<RayHit>> {
         assert_eq!(origins.len(), dirs.len(), "ray_hits: origins and dirs differ in length");
-        run_batch(origins.len(), |i| origins[i], self.bounds, |i| self.ray_hit(origins[i], dirs[i], t_min, t_max))
+        run_batch(
+            origins.len(),
+            |i| origins[i],
+            self.bounds,
+            |i| (origins[i], dirs[i]),
+            |qs, rs| {
+                let always = |_: u32, _: f64| true;
+                self.interleave(
+                    qs.len(),
+                    |k| self.nearest_cast::<false, _>(qs[k].1.0, qs[k].1.1, t_min, t_max, &always),
+                    |q| q.and_then(|q| q.best).map(|c| self.hit(c, 1.0)),
+                    rs,
+                )
+            },
+        )
     }
 
     /// Both first hits from `origin`: `(ray_hit(origin, dir, 0, t_max), ray_hit(origin, −dir, 0,
@@ -857,84 +1212,47 @@ impl Bvh {
     /// each triangle is tested once for both sides). The second hit's `t` is in units of `−dir`
     /// (non-negative).
     pub fn ray_hit_both_ways(&self, origin: DVec3, dir: DVec3, t_max: f64) -> (Option<RayHit>, Option<RayHit>) {
+        match self.both_ways_cast(origin, dir, t_max) {
+            Some((pre, q)) => self.both_ways_hits(&self.traverse(&pre, q)),
+            None => (None, None),
+        }
+    }
+
+    /// The prepared ray and initial state of [`Bvh::ray_hit_both_ways`]; `None` when nothing
+    /// can be hit.
+    #[inline(always)]
+    fn both_ways_cast(&self, origin: DVec3, dir: DVec3, t_max: f64) -> Option<(RayPre, BothWays)> {
         if self.tris.is_empty() || !origin.is_finite() || !dir.is_finite() || dir == DVec3::ZERO || !(0.0 <= t_max) {
-            return (None, None);
+            return None;
         }
-        let pre = RayPre::new(origin, dir);
-        // Per side: best key (t along that side's direction), triangle id, leaf slot, t, U, V, W, 1/det.
-        let (mut kp, mut kn) = (t_max, t_max);
-        let (mut tp, mut tn) = (u32::MAX, u32::MAX);
-        let mut bp: Option<Candidate> = None;
-        let mut bn: Option<Candidate> = None;
-        let mut stack = [(0u32, 0.0f64, 0.0f64); STACK];
-        let mut sp = 0usize;
-        let (a, b) = pre.slab(self.node(0), -kn, kp);
-        if !(a <= b) {
-            return (None, None);
-        }
-        let mut node = 0u32;
-        loop {
-            let nd = self.node(node);
-            if nd.count > 0 {
-                let start = nd.index as usize;
-                for i in start..start + nd.count as usize {
-                    if let Some((t, u, v, w, inv_det)) = pre.triangle(&self.tris[i]) {
-                        let id = self.ids[i];
-                        if t >= 0.0 && (t < kp || (t == kp && id < tp)) {
-                            kp = t;
-                            tp = id;
-                            bp = Some((i, t, u, v, w, inv_det));
-                        }
-                        if t <= 0.0 && (-t < kn || (-t == kn && id < tn)) {
-                            kn = -t;
-                            tn = id;
-                            bn = Some((i, t, u, v, w, inv_det));
-                        }
-                    }
-                }
-            } else {
-                let c0 = nd.index * 2;
-                let (a0, b0) = pre.slab(self.node(c0), -kn, kp);
-                let (a1, b1) = pre.slab(self.node(c0 + 1), -kn, kp);
-                let v0 = a0 <= b0;
-                let v1 = a1 <= b1;
-                if v0 || v1 {
-                    if v0 && v1 {
-                        // Nearer to the origin first (|t| of the interval's closest end).
-                        let (near, far, fa, fb) = if nearest_abs_t(a1, b1) < nearest_abs_t(a0, b0) { (c0 + 1, c0, a0, b0) } else { (c0, c0 + 1, a1, b1) };
-                        stack[sp] = (far, fa, fb);
-                        sp += 1;
-                        node = near;
-                    } else {
-                        node = if v0 { c0 } else { c0 + 1 };
-                    }
-                    continue;
-                }
-            }
-            loop {
-                if sp == 0 {
-                    return (bp.map(|c| self.hit(c, 1.0)), bn.map(|c| self.hit(c, -1.0)));
-                }
-                sp -= 1;
-                let (n, a, b) = stack[sp];
-                // Still overlapping the shrinking interval [−kn, kp]? (Conservative: a, b were
-                // computed against a wider one.)
-                if a <= kp && b >= -kn {
-                    node = n;
-                    break;
-                }
-            }
-        }
+        Some((RayPre::new(origin, dir, self.coord_max), BothWays { kp: t_max, kn: t_max, tp: u32::MAX, tn: u32::MAX, bp: None, bn: None }))
+    }
+
+    fn both_ways_hits(&self, q: &BothWays) -> (Option<RayHit>, Option<RayHit>) {
+        (q.bp.map(|c| self.hit(c, 1.0)), q.bn.map(|c| self.hit(c, -1.0)))
     }
 
     /// [`Bvh::ray_hit_both_ways`] for every `(origins[i], dirs[i])`, in parallel, order preserved
     /// (Morton order internally for large batches). Panics if the slices differ in length.
     pub fn ray_hits_both_ways(&self, origins: &[DVec3], dirs: &[DVec3], t_max: f64) -> Vec<(Option<RayHit>, Option<RayHit>)> {
         assert_eq!(origins.len(), dirs.len(), "ray_hits_both_ways: origins and dirs differ in length");
-        run_batch(origins.len(), |i| origins[i], self.bounds, |i| Some(self.ray_hit_both_ways(origins[i], dirs[i], t_max)))
-            .into_iter()
-            .map(|r| r.unwrap_or((None, None)))
-            .collect()
+        run_batch(
+            origins.len(),
+            |i| origins[i],
+            self.bounds,
+            |i| (origins[i], dirs[i]),
+            |qs, rs| {
+                self.interleave(
+                    qs.len(),
+                    |k| self.both_ways_cast(qs[k].1.0, qs[k].1.1, t_max),
+                    |q| Some(q.map_or((None, None), |q| self.both_ways_hits(&q))),
+                    rs,
+                )
+            },
+        )
+        .into_iter()
+        .map(|r| r.unwrap_or((None, None)))
+        .collect()
     }
 
     /// [`Bvh::line_hit`] for every `(origins[i], dirs[i])`, in parallel, order preserved (large
@@ -942,88 +1260,332 @@ impl Bvh {
     /// Panics if the slices differ in length.
     pub fn line_hits(&self, origins: &[DVec3], dirs: &[DVec3], max_t: f64) -> Vec<Option<RayHit>> {
         assert_eq!(origins.len(), dirs.len(), "line_hits: origins and dirs differ in length");
-        run_batch(origins.len(), |i| origins[i], self.bounds, |i| self.line_hit(origins[i], dirs[i], max_t))
+        run_batch(
+            origins.len(),
+            |i| origins[i],
+            self.bounds,
+            |i| (origins[i], dirs[i]),
+            |qs, rs| {
+                let always = |_: u32, _: f64| true;
+                self.interleave(
+                    qs.len(),
+                    |k| self.nearest_cast::<true, _>(qs[k].1.0, qs[k].1.1, -max_t, max_t, &always),
+                    |q| q.and_then(|q| q.best).map(|c| self.hit(c, 1.0)),
+                    rs,
+                )
+            },
+        )
     }
 
     /// [`Bvh::line_hit_filtered`] for every query; `accept(query, triangle, t)` gets the query's
     /// index. Parallel, order preserved. Panics if the slices differ in length.
     pub fn line_hits_filtered(&self, origins: &[DVec3], dirs: &[DVec3], max_t: f64, accept: impl Fn(usize, u32, f64) -> bool + Sync) -> Vec<Option<RayHit>> {
         assert_eq!(origins.len(), dirs.len(), "line_hits_filtered: origins and dirs differ in length");
-        run_batch(origins.len(), |i| origins[i], self.bounds, |q| self.cast::<true, _>(origins[q], dirs[q], -max_t, max_t, &|f, t| accept(q, f, t)))
+        run_batch(
+            origins.len(),
+            |i| origins[i],
+            self.bounds,
+            |i| (origins[i], dirs[i]),
+            |qs, rs| {
+                // One predicate per block position, each knowing its query's index.
+                let accepts: Vec<_> = qs
+                    .iter()
+                    .map(|&(i, _)| {
+                        let accept = &accept;
+                        move |f: u32, t: f64| accept(i, f, t)
+                    })
+                    .collect();
+                self.interleave(
+                    qs.len(),
+                    |k| self.nearest_cast::<true, _>(qs[k].1.0, qs[k].1.1, -max_t, max_t, &accepts[k]),
+                    |q| q.and_then(|q| q.best).map(|c| self.hit(c, 1.0)),
+                    rs,
+                )
+            },
+        )
     }
 
     /// Ray (`LINE = false`: key `t`, `t ∈ [lo, hi]`) or line (`LINE = true`: key `|t|`,
     /// `|t| ≤ hi`, `lo = −hi`) traversal, nearest accepted hit.
     #[inline(always)]
     fn cast<const LINE: bool, F: Fn(u32, f64) -> bool>(&self, org: DVec3, dir: DVec3, lo: f64, hi: f64, accept: &F) -> Option<RayHit> {
+        let (pre, q) = self.nearest_cast::<LINE, F>(org, dir, lo, hi, accept)?;
+        self.traverse(&pre, q).best.map(|c| self.hit(c, 1.0))
+    }
+
+    /// The prepared ray and initial state of [`Bvh::cast`]; `None` when nothing can be hit.
+    #[inline(always)]
+    fn nearest_cast<'a, const LINE: bool, F: Fn(u32, f64) -> bool>(
+        &self,
+        org: DVec3,
+        dir: DVec3,
+        lo: f64,
+        hi: f64,
+        accept: &'a F,
+    ) -> Option<(RayPre, Nearest<'a, LINE, F>)> {
         if self.tris.is_empty() || !org.is_finite() || !dir.is_finite() || dir == DVec3::ZERO || !(lo <= hi) {
             return None;
         }
-        let pre = RayPre::new(org, dir);
-        let mut best_key = hi;
-        let mut best_tri = u32::MAX;
-        let mut best: Option<Candidate> = None;
+        Some((RayPre::new(org, dir, self.coord_max), Nearest { lo, best_key: hi, best_tri: u32::MAX, best: None, accept }))
+    }
 
-        // Entry key of a node's box for the current best, NaN when it can be skipped.
-        let enter = |n: &Node, best_key: f64| -> f64 {
-            let (a, b) = pre.slab(n, if LINE { -best_key } else { lo }, best_key);
-            if !(a <= b) {
-                f64::NAN
-            } else if !LINE {
-                a
-            } else {
-                nearest_abs_t(a, b)
-            }
-        };
-
-        let mut stack = [(0u32, 0.0f64); STACK];
-        let mut sp = 0usize;
-        let mut node = 0u32;
-        if !(enter(self.node(0), best_key) <= best_key) {
-            return None;
+    /// Prefetches a child's node or leaf triangles.
+    #[inline(always)]
+    fn prefetch(&self, c: Child) {
+        if !c.is_leaf() {
+            prefetch(self.nodes.as_ptr().wrapping_add(c.index as usize), std::mem::size_of::<Node>());
+        } else {
+            prefetch(self.packets.as_ptr().wrapping_add(c.packet()), std::mem::size_of::<Packet>());
+            prefetch(self.tris.as_ptr().wrapping_add(c.index as usize), c.slots().len() * std::mem::size_of::<[DVec3; 3]>());
         }
+    }
+
+    /// Depth-first traversal for a cast (see [`Walk`]); returns the final state of `q`.
+    #[inline(always)]
+    fn traverse<Q: CastQuery>(&self, pre: &RayPre, q: Q) -> Q {
+        let mut stack = [MaybeUninit::uninit(); STACK];
+        let mut w = Walk::new(*pre, q);
+        while w.step(self, &mut stack) {}
+        w.q
+    }
+
+    /// Runs casts `0..n` (`start(k)`: the prepared ray and initial state, `None` for a cast
+    /// that cannot hit) [`INTERLEAVE`] at a time, one node or leaf of each in turn, so that
+    /// while one waits for its next node from memory the others compute. `done` turns a final
+    /// state (or `None`) into result `out[k]`. Each result is the one [`Bvh::traverse`] gives.
+    fn interleave<Q: CastQuery, T>(&self, n: usize, start: impl Fn(usize) -> Option<(RayPre, Q)>, done: impl Fn(Option<Q>) -> T, out: &mut [T]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the feature was detected.
+            return unsafe { self.interleave_avx2(n, start, done, out) };
+        }
+        self.interleave_impl(n, start, done, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn interleave_avx2<Q: CastQuery, T>(&self, n: usize, start: impl Fn(usize) -> Option<(RayPre, Q)>, done: impl Fn(Option<Q>) -> T, out: &mut [T]) {
+        self.interleave_impl(n, start, done, out)
+    }
+
+    #[inline(always)]
+    fn interleave_impl<Q: CastQuery, T>(&self, n: usize, start: impl Fn(usize) -> Option<(RayPre, Q)>, done: impl Fn(Option<Q>) -> T, out: &mut [T]) {
+        let mut stacks = [[MaybeUninit::uninit(); STACK]; INTERLEAVE];
+        let mut walks: [Option<(usize, Walk<Q>)>; INTERLEAVE] = std::array::from_fn(|_| None);
+        let mut next = 0;
         loop {
-            let nd = self.node(node);
-            if nd.count > 0 {
-                let start = nd.index as usize;
-                for i in start..start + nd.count as usize {
-                    if let Some((t, u, v, w, inv_det)) = pre.triangle(&self.tris[i]) {
-                        let key = if LINE { t.abs() } else { t };
-                        let id = self.ids[i];
-                        if (LINE || t >= lo) && (key < best_key || (key == best_key && id < best_tri)) && accept(id, t) {
-                            best_key = key;
-                            best_tri = id;
-                            best = Some((i, t, u, v, w, inv_det));
-                        }
+            let mut busy = false;
+            for (slot, stack) in walks.iter_mut().zip(stacks.iter_mut()) {
+                while slot.is_none() && next < n {
+                    match start(next) {
+                        Some((pre, q)) => *slot = Some((next, Walk::new(pre, q))),
+                        None => out[next] = done(None),
                     }
+                    next += 1;
                 }
-            } else {
-                let c0 = nd.index * 2;
-                let k0 = enter(self.node(c0), best_key);
-                let k1 = enter(self.node(c0 + 1), best_key);
-                let v0 = k0 <= best_key;
-                let v1 = k1 <= best_key;
-                if v0 || v1 {
-                    if v0 && v1 {
-                        let (near, far, kf) = if k1 < k0 { (c0 + 1, c0, k0) } else { (c0, c0 + 1, k1) };
-                        stack[sp] = (far, kf);
-                        sp += 1;
-                        node = near;
-                    } else {
-                        node = if v0 { c0 } else { c0 + 1 };
+                if let Some((k, w)) = slot {
+                    busy = true;
+                    if !w.step(self, stack) {
+                        let k = *k;
+                        let (_, w) = slot.take().expect("slot is busy");
+                        out[k] = done(Some(w.q));
                     }
-                    continue;
                 }
             }
-            loop {
-                if sp == 0 {
-                    return best.map(|c| self.hit(c, 1.0));
+            if !busy {
+                return;
+            }
+        }
+    }
+}
+
+/// Casts interleaved per thread by [`Bvh::interleave`].
+const INTERLEAVE: usize = 8;
+
+/// A deferred child of a cast and its `[a, b]`.
+type Deferred = (Child, f32, f32);
+
+/// One cast in progress, as a resumable depth-first traversal: children whose box meets the
+/// cast's current interval are visited nearest first, the rest deferred on a fixed stack with
+/// their interval and skipped when popped if the interval has shrunk past them; leaves go to
+/// `q`, through the `f32` prefilter.
+struct Walk<Q> {
+    pre: RayPre,
+    q: Q,
+    /// The node or leaf to visit next (already prefetched).
+    cur: Child,
+    /// The interval of `q` and its `f32` outward rounding.
+    lo: f64,
+    hi: f64,
+    lo32: f32,
+    hi32: f32,
+    /// Stack entries `..sp` are initialised.
+    sp: usize,
+}
+
+impl<Q: CastQuery> Walk<Q> {
+    fn new(pre: RayPre, q: Q) -> Walk<Q> {
+        let (lo, hi) = q.interval();
+        Walk { pre, q, cur: Child::ROOT, lo, hi, lo32: f32_down(lo), hi32: f32_up(hi), sp: 0 }
+    }
+
+    /// Visits `cur` and picks the next node or leaf (prefetching it); false when done.
+    #[inline(always)]
+    fn step(&mut self, bvh: &Bvh, stack: &mut [MaybeUninit<Deferred>; STACK]) -> bool {
+        let cur = self.cur;
+        if !cur.is_leaf() {
+            let n = &bvh.nodes[cur.index as usize];
+            let (a, b) = self.pre.slabs(n, self.lo32, self.hi32);
+            let mut mask = 0u32;
+            for l in 0..WIDTH {
+                mask |= ((a[l] <= b[l]) as u32) << l;
+            }
+            if mask != 0 {
+                // The hit children's node or triangles are read soon: fetch them now.
+                let mut bits = mask;
+                while bits != 0 {
+                    bvh.prefetch(n.child(bits.trailing_zeros() as usize));
+                    bits &= bits - 1;
                 }
-                sp -= 1;
-                let (n, k) = stack[sp];
-                if k <= best_key {
-                    node = n;
-                    break;
+                if mask & (mask - 1) == 0 {
+                    self.cur = n.child(mask.trailing_zeros() as usize);
+                    return true;
+                }
+                // Rays: by entry `t`; lines: by `|t|` of the interval's end nearest to 0.
+                let key: [f32; WIDTH] = if Q::ABS {
+                    std::array::from_fn(|l| {
+                        let k = if a[l] > -b[l] { a[l] } else { -b[l] };
+                        if k > 0.0 { k } else { 0.0 }
+                    })
+                } else {
+                    a
+                };
+                let (lanes, m) = sorted_lanes(mask, &key);
+                for &l in lanes[1..m].iter().rev() {
+                    stack[self.sp].write((n.child(l), a[l], b[l]));
+                    self.sp += 1;
+                }
+                self.cur = n.child(lanes[0]);
+                return true;
+            }
+        } else {
+            let p = &bvh.packets[cur.packet()];
+            let cand = self.pre.candidates(p);
+            if cand != 0 {
+                self.q.leaf(bvh, &self.pre, cur.index as usize, cand);
+                let (lo, hi) = self.q.interval();
+                if (lo, hi) != (self.lo, self.hi) {
+                    (self.lo, self.hi) = (lo, hi);
+                    (self.lo32, self.hi32) = (f32_down(lo), f32_up(hi));
+                }
+            }
+        }
+        while self.sp > 0 {
+            self.sp -= 1;
+            // SAFETY: entries below the old `sp` were written above.
+            let (c, a, b) = unsafe { stack[self.sp].assume_init() };
+            // Still meeting the (shrinking) interval? Conservative: `[a, b]` was computed
+            // against a wider one.
+            if a as f64 <= self.hi && b as f64 >= self.lo {
+                self.cur = c;
+                return true;
+            }
+        }
+        false
+    }
+}
+
+/// The slots `start + l` for the set bits `l` of `lanes`, in increasing order.
+#[inline(always)]
+fn slots(start: usize, lanes: u32) -> impl Iterator<Item = usize> {
+    let mut bits = lanes;
+    std::iter::from_fn(move || {
+        (bits != 0).then(|| {
+            let l = bits.trailing_zeros() as usize;
+            bits &= bits - 1;
+            start + l
+        })
+    })
+}
+
+/// A cast's state during [`Bvh::traverse`]: the parameter interval still of interest, and
+/// what testing a leaf's triangles does to it.
+trait CastQuery {
+    /// Order children by the `|t|` of their nearest point (lines), not by entry `t` (rays).
+    const ABS: bool;
+    /// `[lo, hi]`: only hits with `t` in it can still improve the result.
+    fn interval(&self) -> (f64, f64);
+    /// Tests the triangles of leaf slots `start + l` for the bits `l` of `lanes`.
+    fn leaf(&mut self, bvh: &Bvh, pre: &RayPre, start: usize, lanes: u32);
+}
+
+/// Nearest accepted hit along a ray (`LINE = false`: key `t`, `t ≥ lo`) or a line (`LINE =
+/// true`: key `|t|`); ties by the lowest triangle id.
+struct Nearest<'a, const LINE: bool, F> {
+    lo: f64,
+    best_key: f64,
+    best_tri: u32,
+    best: Option<Candidate>,
+    accept: &'a F,
+}
+
+impl<const LINE: bool, F: Fn(u32, f64) -> bool> CastQuery for Nearest<'_, LINE, F> {
+    const ABS: bool = LINE;
+
+    #[inline(always)]
+    fn interval(&self) -> (f64, f64) {
+        (if LINE { -self.best_key } else { self.lo }, self.best_key)
+    }
+
+    #[inline(always)]
+    fn leaf(&mut self, bvh: &Bvh, pre: &RayPre, start: usize, lanes: u32) {
+        for i in slots(start, lanes) {
+            if let Some((t, u, v, w, inv_det)) = pre.triangle(&bvh.tris[i]) {
+                let key = if LINE { t.abs() } else { t };
+                let id = bvh.ids[i];
+                if (LINE || t >= self.lo) && (key < self.best_key || (key == self.best_key && id < self.best_tri)) && (self.accept)(id, t) {
+                    self.best_key = key;
+                    self.best_tri = id;
+                    self.best = Some((i, t, u, v, w, inv_det));
+                }
+            }
+        }
+    }
+}
+
+/// Both first hits from the origin, along `dir` (`t ≥ 0`, key `t`) and along `−dir` (`t ≤ 0`,
+/// key `−t`), each within its own shrinking limit; ties by the lowest triangle id.
+struct BothWays {
+    kp: f64,
+    kn: f64,
+    tp: u32,
+    tn: u32,
+    bp: Option<Candidate>,
+    bn: Option<Candidate>,
+}
+
+impl CastQuery for BothWays {
+    const ABS: bool = true;
+
+    #[inline(always)]
+    fn interval(&self) -> (f64, f64) {
+        (-self.kn, self.kp)
+    }
+
+    #[inline(always)]
+    fn leaf(&mut self, bvh: &Bvh, pre: &RayPre, start: usize, lanes: u32) {
+        for i in slots(start, lanes) {
+            if let Some((t, u, v, w, inv_det)) = pre.triangle(&bvh.tris[i]) {
+                let id = bvh.ids[i];
+                if t >= 0.0 && (t < self.kp || (t == self.kp && id < self.tp)) {
+                    self.kp = t;
+                    self.tp = id;
+                    self.bp = Some((i, t, u, v, w, inv_det));
+                }
+                if t <= 0.0 && (-t < self.kn || (-t == self.kn && id < self.tn)) {
+                    self.kn = -t;
+                    self.tn = id;
+                    self.bn = Some((i, t, u, v, w, inv_det));
                 }
             }
         }
@@ -1052,8 +1614,8 @@ mod tests {
 
     #[test]
     fn node_layout_is_compact() {
-        assert_eq!(std::mem::size_of::<Node>(), 32);
-        assert_eq!(std::mem::align_of::<NodePair>(), 64);
+        assert_eq!(std::mem::size_of::<Node>(), 256);
+        assert_eq!(std::mem::align_of::<Node>(), 64);
     }
 
     #[test]
@@ -1304,7 +1866,7 @@ mod tests {
     }
 
     fn brute_cast(pos: &[DVec3], tri: &[[u32; 3]], o: DVec3, d: DVec3, lo: f64, hi: f64, line: bool) -> Option<RayHit> {
-        let pre = RayPre::new(o, d);
+        let pre = RayPre::new(o, d, [0.0; 3]);
         let mut best: Option<(f64, RayHit)> = None;
         for (f, t) in tri.iter().enumerate() {
             let c = [pos[t[0] as usize], pos[t[1] as usize], pos[t[2] as usize]];
@@ -1361,7 +1923,7 @@ mod tests {
             // Ray test against Möller–Trumbore (random rays essentially never graze an edge).
             let o = 2.0 * random_dir(&mut rng);
             let d = random_dir(&mut rng) * rng.random_range(0.1..10.0);
-            let ours = RayPre::new(o, d).triangle(&[a, b, c]).map(|h| h.0);
+            let ours = RayPre::new(o, d, [0.0; 3]).triangle(&[a, b, c]).map(|h| h.0);
             let mt = moller_trumbore(o, d, [a, b, c]);
             assert_eq!(ours.is_some(), mt.is_some(), "{o} {d}");
             if let (Some(x), Some(y)) = (ours, mt) {
@@ -1491,7 +2053,7 @@ mod tests {
                 let bvh = Bvh::new(&pos, &tri);
                 let cp = bvh.closest_points(&ps, f64::INFINITY);
                 let lh = bvh.line_hits(&ps, &ds, f64::INFINITY);
-                (bvh.pairs, bvh.ids, cp, lh)
+                ((bvh.nodes, bvh.packets, bvh.ids), cp, lh)
             })
         };
         let one = run(1);
@@ -1501,8 +2063,8 @@ mod tests {
         assert!(ps.len() >= BATCH_SORT_MIN);
         let bvh = Bvh::new(&pos, &tri);
         for i in 0..ps.len() {
-            assert_eq!(one.2[i], bvh.closest_point(ps[i], f64::INFINITY));
-            assert_eq!(one.3[i], bvh.line_hit(ps[i], ds[i], f64::INFINITY));
+            assert_eq!(one.1[i], bvh.closest_point(ps[i], f64::INFINITY));
+            assert_eq!(one.2[i], bvh.line_hit(ps[i], ds[i], f64::INFINITY));
         }
         let rays = bvh.ray_hits(&ps, &ds, 0.0, f64::INFINITY);
         let both = bvh.ray_hits_both_ways(&ps, &ds, f64::INFINITY);
@@ -1533,12 +2095,29 @@ mod tests {
             tri.push([k, k + 1, k + 2]);
         }
         let bvh = Bvh::new(&pos, &tri);
-        fn depth(bvh: &Bvh, i: u32) -> usize {
-            let n = bvh.node(i);
-            if n.count > 0 { 0 } else { 1 + depth(bvh, 2 * n.index).max(depth(bvh, 2 * n.index + 1)) }
+        // Depth of the binary build tree (the median fallback starts at SAH_MAX_DEPTH) and of
+        // the 8-wide tree made from it.
+        fn build_depth(b: &BNode) -> usize {
+            match b {
+                BNode::Leaf { .. } => 0,
+                BNode::Inner { kids, .. } => 1 + build_depth(&kids[0]).max(build_depth(&kids[1])),
+            }
         }
+        fn depth(bvh: &Bvh, i: u32) -> usize {
+            let n = &bvh.nodes[i as usize];
+            (0..WIDTH).filter(|&k| n.count[k] == 0).map(|k| 1 + depth(bvh, n.index[k])).max().unwrap_or(0)
+        }
+        let prims: Vec<Prim> = tri
+            .iter()
+            .map(|t| {
+                let [a, b, c] = t.map(|i| pos[i as usize]);
+                Prim { lo: a.min(b).min(c), hi: a.max(b).max(c), c: (a + b + c) / 3.0 }
+            })
+            .collect();
+        let bd = build_depth(&build_rec(&prims, &mut (0..prims.len() as u32).collect::<Vec<_>>(), 0, 0));
+        assert!(bd > SAH_MAX_DEPTH && bd <= 62, "build depth {bd}: the median fallback is not exercised");
         let d = depth(&bvh, 0);
-        assert!(d > SAH_MAX_DEPTH && d < STACK, "depth {d}: the median fallback is not exercised");
+        assert!(d <= bd && d < MAX_DEPTH, "depth {d} of the 8-wide tree");
         let p = DVec3::new(0.5, 0.3, 0.0);
         assert_eq!(bvh.closest_point(p, f64::INFINITY), brute_closest(&pos, &tri, p, f64::INFINITY));
         for x in [1000f64.powi(2) + 0.2, 1000f64.powi(4) + 0.2] {
@@ -1546,6 +2125,151 @@ mod tests {
             let h = bvh.ray_hit(o, -DVec3::Z, 0.0, 5.0);
             assert_eq!(h, brute_cast(&pos, &tri, o, -DVec3::Z, 0.0, 5.0, false));
             assert!(h.is_some());
+        }
+    }
+
+    // ---- the f32 fast paths are conservative ----------------------------------------------
+
+    /// A random ray of every kind the casts meet: unit and badly scaled directions, origins near
+    /// and far (up to 10⁶ scene sizes), in a scene offset from the coordinate origin.
+    fn wild_ray(rng: &mut ChaCha8Rng, offset: DVec3) -> (DVec3, DVec3) {
+        let far = 10f64.powf(rng.random_range(-1.0..6.0));
+        let o = offset + DVec3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)) * far;
+        let mut d = random_dir(rng) * 10f64.powf(rng.random_range(-3.0..3.0));
+        if rng.random_bool(0.2) {
+            d[rng.random_range(0..3)] *= 1e-7; // nearly parallel to a slab
+        }
+        (o, d)
+    }
+
+    #[test]
+    fn f32_slab_test_contains_the_exact_interval() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut checked = 0;
+        for case in 0..4000 {
+            let offset = if case % 2 == 0 { DVec3::ZERO } else { DVec3::new(1e4, -3e3, 2e4) };
+            // Eight random child boxes, sizes from 1e-4 to 1 around the offset.
+            let mut n = Node::UNUSED;
+            let mut boxes = Vec::new();
+            for k in 0..WIDTH {
+                let c = offset + DVec3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+                let h = DVec3::new(rng.random(), rng.random(), rng.random()) * 10f64.powf(rng.random_range(-4.0..0.0));
+                let (lo, hi) = (c - h, c + h);
+                for a in 0..3 {
+                    n.lo[a][k] = f32_down(lo[a]);
+                    n.hi[a][k] = f32_up(hi[a]);
+                }
+                n.count[k] = 0;
+                boxes.push([0, 1, 2].map(|a| (n.lo[a][k] as f64, n.hi[a][k] as f64)));
+            }
+            let coord_max = [0, 1, 2].map(|a| (offset[a].abs() + 2.0) * (1.0 + 1e-6));
+            let (o, mut d) = wild_ray(&mut rng, offset);
+            if rng.random_bool(0.7) {
+                // Aim at a point of one of the boxes.
+                let bx = boxes[rng.random_range(0..WIDTH)];
+                let q = DVec3::new(rng.random_range(bx[0].0..bx[0].1), rng.random_range(bx[1].0..bx[1].1), rng.random_range(bx[2].0..bx[2].1));
+                d = (q - o) * 10f64.powf(rng.random_range(-3.0..3.0));
+            }
+            let pre = RayPre::new(o, d, coord_max);
+            if !pre.fast {
+                continue;
+            }
+            let (lo, hi) = (-rng.random_range(0.0..1e3), rng.random_range(0.0..1e3));
+            let (a, b) = pre.slabs(&n, f32_down(lo), f32_up(hi));
+            for (k, bx) in boxes.iter().enumerate() {
+                // The interval in f64 (its rounding is ~1e-16 relative, far below f32's).
+                let (mut ea, mut eb) = (lo, hi);
+                for ax in 0..3 {
+                    let (p0, p1) = ((bx[ax].0 - o[ax]) / d[ax], (bx[ax].1 - o[ax]) / d[ax]);
+                    ea = ea.max(p0.min(p1));
+                    eb = eb.min(p0.max(p1));
+                }
+                if ea <= eb {
+                    let slack = 1e-12 * (ea.abs() + eb.abs());
+                    assert!(a[k] as f64 <= ea + slack && b[k] as f64 >= eb - slack, "case {case} lane {k}: f32 [{}, {}] misses f64 [{ea}, {eb}]", a[k], b[k]);
+                    checked += 1;
+                }
+            }
+            for k in 0..WIDTH {
+                // Unused slots never hit.
+                let mut u = n;
+                u.lo[0][k] = f32::INFINITY;
+                u.hi[0][k] = f32::NEG_INFINITY;
+                let (ua, ub) = pre.slabs(&u, f32_down(lo), f32_up(hi));
+                assert!(!(ua[k] <= ub[k]));
+            }
+        }
+        assert!(checked > 2000, "only {checked} intersecting boxes checked");
+    }
+
+    #[test]
+    fn triangle_prefilter_keeps_every_exact_hit() {
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let mut hits = 0;
+        for case in 0..20000 {
+            let offset = if case % 2 == 0 { DVec3::ZERO } else { DVec3::new(-2e3, 5e2, 1e4) };
+            let scale = 10f64.powf(rng.random_range(-4.0..0.0));
+            let tris: Vec<[DVec3; 3]> = (0..WIDTH)
+                .map(|_| {
+                    let c = offset + DVec3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+                    [0; 3].map(|_| c + DVec3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)) * scale)
+                })
+                .collect();
+            let count = rng.random_range(1..=WIDTH);
+            let mut p = Packet { v: [[[0.0; WIDTH]; 3]; 3], start: 0, count: count as u32 };
+            for (l, t) in tris[..count].iter().enumerate() {
+                for c in 0..3 {
+                    for a in 0..3 {
+                        p.v[c][a][l] = t[c][a] as f32;
+                    }
+                }
+            }
+            // Aim at a corner, an edge point or an interior point of one triangle (the hard
+            // cases: the exact test counts edges and corners as inside), from near or far.
+            let t = tris[rng.random_range(0..count)];
+            let (w1, w2) = match rng.random_range(0..3) {
+                0 => (0.0, 0.0),
+                1 => (rng.random::<f64>(), 0.0),
+                _ => (rng.random::<f64>() * 0.5, rng.random::<f64>() * 0.5),
+            };
+            let target = t[0] + (t[1] - t[0]) * w1 + (t[2] - t[0]) * w2;
+            let (o, mut d) = wild_ray(&mut rng, offset);
+            if rng.random_bool(0.7) {
+                d = target - o;
+            }
+            let coord_max = [0, 1, 2].map(|a| (offset[a].abs() + 1.0 + scale) * (1.0 + 1e-6));
+            let pre = RayPre::new(o, d, coord_max);
+            let cand = pre.candidates(&p);
+            assert_eq!(cand & !((1u32 << count) - 1), 0, "lanes past the count");
+            for (l, t) in tris[..count].iter().enumerate() {
+                if pre.triangle(t).is_some() {
+                    hits += 1;
+                    assert!(cand & (1 << l) != 0, "case {case}: exact hit on lane {l} filtered out");
+                }
+            }
+        }
+        assert!(hits > 10000, "only {hits} exact hits checked");
+    }
+
+    #[test]
+    fn casts_agree_with_brute_force_far_from_the_origin_and_along_axes() {
+        // A soup offset by 10⁴ (f32 keeps ~1e-3 there), rays along the axes (the f64 slab path)
+        // and from far away (a wide f32 margin): still the brute-force answers.
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let (pos, tri) = soup(&mut rng, 3000);
+        let off = DVec3::new(1e4, -2e4, 5e3);
+        let pos: Vec<DVec3> = pos.iter().map(|&p| p + off).collect();
+        let bvh = Bvh::new(&pos, &tri);
+        for i in 0..3000 {
+            let (o, d) = if i % 3 == 0 {
+                let mut d = DVec3::ZERO;
+                d[i % 2 * 2] = if i % 4 < 2 { 1.0 } else { -1.0 };
+                (off + DVec3::new(rng.random(), rng.random(), rng.random()), d)
+            } else {
+                wild_ray(&mut rng, off + DVec3::splat(0.5))
+            };
+            assert_eq!(bvh.ray_hit(o, d, 0.0, f64::INFINITY), brute_cast(&pos, &tri, o, d, 0.0, f64::INFINITY, false), "ray {i}");
+            assert_eq!(bvh.line_hit(o, d, f64::INFINITY), brute_cast(&pos, &tri, o, d, f64::NEG_INFINITY, f64::INFINITY, true), "line {i}");
         }
     }
 }

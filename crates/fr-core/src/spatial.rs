@@ -56,10 +56,10 @@ impl PointTree {
     /// Nearest point of every query, computed in the order `order` (a permutation of the query
     /// indices, e.g. a [`morton_order`] kept across ICP iterations), returned by query index.
     /// The order changes the speed only, never a result. Panics if `order` is not a
-    /// permutation of `0..ps.len()` (length or range).
+    /// permutation of `0..ps.len()`.
     pub fn nearest_in_order(&self, ps: &[DVec3], order: &[u32]) -> Vec<Option<(u32, f64)>> {
         assert_eq!(ps.len(), order.len(), "nearest_in_order: order is not a permutation of the queries");
-        run_in_order(order, |i| self.nearest(ps[i]))
+        run_in_order(order, |i| ps[i], |_, p| self.nearest(p))
     }
 
     /// Indices of all points within `radius_abs` of `p` (unsorted).

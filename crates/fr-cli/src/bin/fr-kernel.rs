@@ -11,7 +11,9 @@
 //! fr-kernel closest MESH QUERY --out OUT                         -> seconds; OUT (N,) distances
 //! fr-kernel subdivide IN.obj OUT.obj [--levels L]                -> midpoint subdivision keeping UVs (scale tests)
 //! ```
-//! `--threads N` sets the rayon pool (default: all CPUs). Points are `.npy` (N,3) float64/float32
+//! `--threads N` sets the rayon pool (default: all CPUs); `--repeat R` runs the raycast or closest
+//! kernel R times in the process and reports the median of runs 2..R (run 1 is a warm-up, as the
+//! harness gives the in-process peers). Points are `.npy` (N,3) float64/float32
 //! or the vertices of any mesh fr reads.
 
 use std::collections::HashMap;
@@ -27,7 +29,6 @@ use fr_core::spatial::PointTree;
 use fr_core::tps::Tps;
 use fr_core::{Mesh, UvChannel, io};
 use glam::{DMat3, DVec2, DVec3};
-use rayon::prelude::*;
 use serde_json::json;
 
 #[derive(Parser)]
@@ -36,6 +37,11 @@ struct Cli {
     /// Rayon threads (default: all CPUs).
     #[arg(long, global = true)]
     threads: Option<usize>,
+    /// Runs of the query kernel (raycast, closest) in this process. With more than one, the
+    /// first is a warm-up and `seconds` is the median of the others — what the peers' harness
+    /// does for the in-process libraries it times. Default 1: one cold run.
+    #[arg(long, global = true, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=100))]
+    repeat: u32,
     #[command(subcommand)]
     op: Op,
 }
@@ -165,38 +171,23 @@ fn run() -> Result<()> {
             let t0 = Instant::now();
             let bvh = Bvh::from_mesh(&mesh);
             let build = t0.elapsed().as_secs_f64();
-            let c1 = cpu_seconds();
-            let t1 = Instant::now();
-            // Both ways: one traversal per origin (bit-identical to two `ray_hit`s), in Morton order
-            // of the origins, keeping only the distances (16 bytes per origin, no hit records).
-            let n = o.len();
-            let order = fr_core::spatial::morton_order(n, |i| o[i], bvh.bounds());
-            let ts: Vec<(f64, f64)> = order
-                .par_iter()
-                .with_min_len(64)
-                .map(|&i| {
-                    let i = i as usize;
-                    let tof = |h: Option<fr_core::bvh::RayHit>| h.map_or(f64::INFINITY, |h| h.t);
-                    if both != 0 {
-                        let (f, b) = bvh.ray_hit_both_ways(o[i], d[i], f64::INFINITY);
-                        (tof(f), tof(b))
-                    } else {
-                        (tof(bvh.ray_hit(o[i], d[i], 0.0, f64::INFINITY)), f64::INFINITY)
-                    }
-                })
-                .collect();
-            let mut t = vec![f64::INFINITY; if both != 0 { 2 * n } else { n }];
-            for (&i, &(f, b)) in order.iter().zip(&ts) {
-                t[i as usize] = f;
+            // The library's batch casts (Morton order, interleaved traversals, in parallel); both
+            // ways: one traversal per origin, bit-identical to two `ray_hit`s.
+            let (timing, hits) = timed(cli.repeat, || {
                 if both != 0 {
-                    t[n + i as usize] = b;
+                    bvh.ray_hits_both_ways(&o, &d, f64::INFINITY)
+                } else {
+                    bvh.ray_hits(&o, &d, 0.0, f64::INFINITY).into_iter().map(|h| (h, None)).collect()
                 }
+            });
+            let tof = |h: Option<fr_core::bvh::RayHit>| h.map_or(f64::INFINITY, |h| h.t);
+            let mut t: Vec<f64> = hits.iter().map(|h| tof(h.0)).collect();
+            if both != 0 {
+                t.extend(hits.iter().map(|h| tof(h.1)));
             }
-            let secs = t1.elapsed().as_secs_f64();
-            let cpu = cpu_seconds().zip(c1).map(|(a, b)| a - b);
             write_npy(&out, &t, &[t.len()])?;
-            json!({"seconds": secs, "build_seconds": build, "rays": t.len(), "hits": t.iter().filter(|h| h.is_finite()).count(),
-                   "rays_per_s": t.len() as f64 / secs, "cpu_seconds": cpu, "threads": threads})
+            json!({"seconds": timing.seconds, "build_seconds": build, "rays": t.len(), "hits": t.iter().filter(|h| h.is_finite()).count(),
+                   "rays_per_s": t.len() as f64 / timing.seconds, "cpu_seconds": timing.cpu_seconds, "runs_seconds": timing.runs, "threads": threads})
         }
         Op::Closest { mesh, query, out } => {
             let mesh = io::read_mesh_default(&mesh)?;
@@ -204,14 +195,11 @@ fn run() -> Result<()> {
             let t0 = Instant::now();
             let bvh = Bvh::from_mesh(&mesh);
             let build = t0.elapsed().as_secs_f64();
-            let c1 = cpu_seconds();
-            let t1 = Instant::now();
-            let cps = bvh.closest_points(&q, f64::INFINITY);
-            let secs = t1.elapsed().as_secs_f64();
-            let cpu = cpu_seconds().zip(c1).map(|(a, b)| a - b);
+            let (timing, cps) = timed(cli.repeat, || bvh.closest_points(&q, f64::INFINITY));
             let dist: Vec<f64> = cps.iter().map(|c| c.map_or(f64::INFINITY, |c| c.distance)).collect();
             write_npy(&out, &dist, &[dist.len()])?;
-            json!({"seconds": secs, "build_seconds": build, "queries": dist.len(), "queries_per_s": dist.len() as f64 / secs, "cpu_seconds": cpu, "threads": threads})
+            json!({"seconds": timing.seconds, "build_seconds": build, "queries": dist.len(), "queries_per_s": dist.len() as f64 / timing.seconds,
+                   "cpu_seconds": timing.cpu_seconds, "runs_seconds": timing.runs, "threads": threads})
         }
         Op::Subdivide { input, output, levels } => {
             let mut mesh = io::read_mesh_default(&input)?;
@@ -229,6 +217,34 @@ fn run() -> Result<()> {
     };
     println!("{out}");
     Ok(())
+}
+
+/// Timing of a kernel run `repeat` times: `seconds` is the one run's time, or with more runs
+/// the median of all but the first (a warm-up); `cpu_seconds` is the CPU time of the same runs.
+struct Timing {
+    seconds: f64,
+    cpu_seconds: Option<f64>,
+    runs: Vec<f64>,
+}
+
+/// Runs `kernel` `repeat` times (at least once) and returns the timing and the last result.
+fn timed<T>(repeat: u32, mut kernel: impl FnMut() -> T) -> (Timing, T) {
+    let mut runs = Vec::new();
+    let mut cpus = Vec::new();
+    let mut last = None;
+    for _ in 0..repeat.max(1) {
+        drop(last.take());
+        let c = cpu_seconds();
+        let t = Instant::now();
+        last = Some(kernel());
+        runs.push(t.elapsed().as_secs_f64());
+        cpus.push(cpu_seconds().zip(c).map(|(a, b)| a - b));
+    }
+    let skip = usize::from(runs.len() > 1);
+    let mut idx: Vec<usize> = (skip..runs.len()).collect();
+    idx.sort_by(|&a, &b| runs[a].total_cmp(&runs[b]));
+    let m = idx[idx.len() / 2];
+    (Timing { seconds: runs[m], cpu_seconds: cpus[m], runs }, last.expect("at least one run"))
 }
 
 /// CPU seconds (user + system, all threads) of this process so far, from `/proc/self/stat`
