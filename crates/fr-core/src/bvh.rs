@@ -890,30 +890,24 @@ fn spread3(x: u64) -> u64 {
     (x | x << 2) & 0x1249_2492_4924_9249
 }
 
-/// Cells per axis of the Morton grid: `2^MORTON_BITS`.
-const MORTON_BITS: u32 = 10;
-
-/// Morton (Z-order) key of `p` in a grid of `2^MORTON_BITS` cells per axis over `bounds` (NaN
-/// maps to cell 0): `3 · MORTON_BITS` bits.
+/// Morton (Z-order) key of `p` in a 2²¹-cell grid over `bounds` (NaN maps to cell 0).
 #[inline]
 fn morton_key(p: DVec3, bounds: &Aabb, scale: DVec3) -> u64 {
-    let cells = ((1u64 << MORTON_BITS) - 1) as f64;
+    let cells = ((1u64 << 21) - 1) as f64;
     let c = ((p - bounds.min) * scale).clamp(DVec3::ZERO, DVec3::splat(cells));
     spread3(c.x as u64) | spread3(c.y as u64) << 1 | spread3(c.z as u64) << 2
 }
 
 /// Indices `0..n` sorted by the Morton key of `points(i)` within `bounds` (ties by index), so
 /// that consecutive entries are spatially close: a query order that shares cached tree nodes.
-/// (A 1024³ grid: finer than the spacing of any batch that fits in memory, for this purpose.)
 pub fn morton_order(n: usize, points: impl Fn(usize) -> DVec3 + Sync, bounds: Aabb) -> Vec<u32> {
     assert!(n <= u32::MAX as usize, "morton_order: too many points");
     let size = bounds.size();
-    let cells = ((1u64 << MORTON_BITS) - 1) as f64;
+    let cells = ((1u64 << 21) - 1) as f64;
     let scale = DVec3::select(size.cmpgt(DVec3::ZERO), DVec3::splat(cells) / size, DVec3::ZERO);
-    // Key and index in one u64 (30 + 32 bits): sorting it sorts by key, then index.
-    let mut keys: Vec<u64> = (0..n).into_par_iter().with_min_len(1024).map(|i| morton_key(points(i), &bounds, scale) << 32 | i as u64).collect();
+    let mut keys: Vec<(u64, u32)> = (0..n).into_par_iter().with_min_len(1024).map(|i| (morton_key(points(i), &bounds, scale), i as u32)).collect();
     keys.par_sort_unstable();
-    keys.into_iter().map(|k| k as u32).collect()
+    keys.into_iter().map(|k| k.1).collect()
 }
 
 /// Queries gathered at a time by [`run_in_order`].
