@@ -1299,6 +1299,36 @@ impl Bvh {
         )
     }
 
+    /// [`Bvh::line_hit_filtered`] for every query on the calling thread, in the given order
+    /// (no sort, no threads: for callers that are already parallel and whose queries are
+    /// already coherent, e.g. texels in raster order); the casts are interleaved as in the
+    /// batch forms. `accept(triangle, t, dir)` gets the query's direction. Panics if the slices
+    /// differ in length.
+    pub(crate) fn line_hits_filtered_here(
+        &self,
+        origins: &[DVec3],
+        dirs: &[DVec3],
+        max_t: f64,
+        accept: impl Fn(u32, f64, DVec3) -> bool,
+    ) -> Vec<Option<RayHit>> {
+        assert_eq!(origins.len(), dirs.len(), "line_hits_filtered_here: origins and dirs differ in length");
+        let accepts: Vec<_> = dirs
+            .iter()
+            .map(|&d| {
+                let accept = &accept;
+                move |f: u32, t: f64| accept(f, t, d)
+            })
+            .collect();
+        let mut out = vec![None; origins.len()];
+        self.interleave(
+            origins.len(),
+            |k| self.nearest_cast::<true, _>(origins[k], dirs[k], -max_t, max_t, &accepts[k]),
+            |q| q.and_then(|q| q.best).map(|c| self.hit(c, 1.0)),
+            &mut out,
+        );
+        out
+    }
+
     /// Ray (`LINE = false`: key `t`, `t ∈ [lo, hi]`) or line (`LINE = true`: key `|t|`,
     /// `|t| ≤ hi`, `lo = −hi`) traversal, nearest accepted hit.
     #[inline(always)]

@@ -184,18 +184,28 @@ impl<'a> TextureTarget<'a> {
         self.diagonal
     }
 
-    /// Nearest accepted hit along the line `origin + t·normal` (`normal` unit), `|t| ≤ max_t`;
-    /// else, with `closest_abs`, the closest target point within that distance (`t` = its
-    /// distance; the flag is true).
-    #[inline]
-    fn cast(&self, origin: DVec3, normal: DVec3, c: &Cast) -> Option<(RayHit, bool)> {
-        let line = match c.cos_min {
-            None => self.bvh.line_hit(origin, normal, c.max_t),
-            Some(cm) => self.bvh.line_hit_filtered(origin, normal, c.max_t, |f, _| self.face_normals[f as usize].dot(normal) >= cm),
+    /// Per line `origins[k] + t·normals[k]` (`normals[k]` unit, not zero): the nearest accepted
+    /// hit with `|t| ≤ max_t`; else, with `closest_abs`, the closest target point within that
+    /// distance (`t` = its distance; the flag is true). On the calling thread, in order
+    /// (coherent queries, e.g. one band of texels; the line casts are interleaved).
+    fn cast_many(&self, origins: &[DVec3], normals: &[DVec3], c: &Cast) -> Vec<Option<(RayHit, bool)>> {
+        let lines = match c.cos_min {
+            None => self.bvh.line_hits_filtered_here(origins, normals, c.max_t, |_, _, _| true),
+            Some(cm) => self.bvh.line_hits_filtered_here(origins, normals, c.max_t, |f, _, n| self.face_normals[f as usize].dot(n) >= cm),
         };
-        if let Some(h) = line {
-            return Some((h, false));
-        }
+        lines
+            .into_iter()
+            .zip(origins)
+            .map(|(line, &o)| match line {
+                Some(h) => Some((h, false)),
+                None => self.closest_fallback(o, c),
+            })
+            .collect()
+    }
+
+    /// The closest target point within `c.closest_abs` (when set) as a hit (`t` = its distance;
+    /// the flag is true).
+    fn closest_fallback(&self, origin: DVec3, c: &Cast) -> Option<(RayHit, bool)> {
         let cp = self.bvh.closest_point(origin, c.closest_abs?)?;
         Some((RayHit { t: cp.distance, point: cp.point, triangle: cp.triangle, barycentric: cp.barycentric }, true))
     }
@@ -536,6 +546,9 @@ pub fn synthesize_texture(
             let y_hi = (y_lo + BAND).min(h);
             let n = (y_hi - y_lo) * w;
             let mut o = BandOut { rgba: vec![0; 4 * n], state: vec![TexelState::Empty; n], conf: vec![0; n], owner: vec![u32::MAX; n], closest: 0 };
+            // Rasterise: each texel's surface point and normal (first owner wins).
+            let mut texels: Vec<(usize, usize, usize, DVec3)> = Vec::new();
+            let (mut ps, mut ns) = (Vec::new(), Vec::new());
             for &f in tris {
                 let [ia, ib, ic] = fitted.triangles[f as usize].map(|i| i as usize);
                 let (pa, pb, pc) = (fitted.positions[ia], fitted.positions[ib], fitted.positions[ic]);
@@ -546,9 +559,19 @@ pub fn synthesize_texture(
                         return;
                     }
                     o.owner[i] = f;
-                    let p = bw.x * pa + bw.y * pb + bw.z * pc;
                     let nrm = (bw.x * na + bw.y * nb + bw.z * nc).normalize_or_zero();
-                    let hit = if nrm == DVec3::ZERO { None } else { target.cast(p, nrm, &cast) };
+                    texels.push((i, x, y, nrm));
+                    if nrm != DVec3::ZERO {
+                        ps.push(bw.x * pa + bw.y * pb + bw.z * pc);
+                        ns.push(nrm);
+                    }
+                });
+            }
+            // Cast (the band's lines together, interleaved), then sample.
+            let mut hits = target.cast_many(&ps, &ns, &cast).into_iter();
+            for (i, x, y, nrm) in texels {
+                {
+                    let hit = if nrm == DVec3::ZERO { None } else { hits.next().expect("one cast per texel with a normal") };
                     let colour = match &hit {
                         Some((hit, by_closest)) => {
                             let c = if *by_closest {
@@ -583,7 +606,7 @@ pub fn synthesize_texture(
                         }
                         px[3] = 255;
                     }
-                });
+                }
             }
             o
         })
