@@ -1183,21 +1183,7 @@ impl Bvh {
     /// results are identical). Panics if the slices differ in length.
     pub fn ray_hits(&self, origins: &[DVec3], dirs: &[DVec3], t_min: f64, t_max: f64) -> Vec<Option<RayHit>> {
         assert_eq!(origins.len(), dirs.len(), "ray_hits: origins and dirs differ in length");
-        run_batch(
-            origins.len(),
-            |i| origins[i],
-            self.bounds,
-            |i| (origins[i], dirs[i]),
-            |qs, rs| {
-                let always = |_: u32, _: f64| true;
-                self.interleave(
-                    qs.len(),
-                    |k| self.nearest_cast::<false, _>(qs[k].1.0, qs[k].1.1, t_min, t_max, &always),
-                    |q| q.and_then(|q| q.best).map(|c| self.hit(c, 1.0)),
-                    rs,
-                )
-            },
-        )
+        self.cast_batch::<false>(origins, dirs, t_min, t_max, |_, _, _| true)
     }
 
     /// Both first hits from `origin`: `(ray_hit(origin, dir, 0, t_max), ray_hit(origin, −dir, 0,
@@ -1230,20 +1216,9 @@ impl Bvh {
     /// (Morton order internally for large batches). Panics if the slices differ in length.
     pub fn ray_hits_both_ways(&self, origins: &[DVec3], dirs: &[DVec3], t_max: f64) -> Vec<(Option<RayHit>, Option<RayHit>)> {
         assert_eq!(origins.len(), dirs.len(), "ray_hits_both_ways: origins and dirs differ in length");
-        run_batch(
-            origins.len(),
-            |i| origins[i],
-            self.bounds,
-            |i| (origins[i], dirs[i]),
-            |qs, rs| {
-                self.interleave(
-                    qs.len(),
-                    |k| self.both_ways_cast(qs[k].1.0, qs[k].1.1, t_max),
-                    |q| Some(q.map_or((None, None), |q| self.both_ways_hits(&q))),
-                    rs,
-                )
-            },
-        )
+        self.run_rays(origins, dirs, |qs, rs| {
+            self.interleave(qs.len(), |k| self.both_ways_cast(qs[k].1.0, qs[k].1.1, t_max), |q| Some(q.map_or((None, None), |q| self.both_ways_hits(&q))), rs)
+        })
         .into_iter()
         .map(|r| r.unwrap_or((None, None)))
         .collect()
@@ -1254,49 +1229,52 @@ impl Bvh {
     /// Panics if the slices differ in length.
     pub fn line_hits(&self, origins: &[DVec3], dirs: &[DVec3], max_t: f64) -> Vec<Option<RayHit>> {
         assert_eq!(origins.len(), dirs.len(), "line_hits: origins and dirs differ in length");
-        run_batch(
-            origins.len(),
-            |i| origins[i],
-            self.bounds,
-            |i| (origins[i], dirs[i]),
-            |qs, rs| {
-                let always = |_: u32, _: f64| true;
-                self.interleave(
-                    qs.len(),
-                    |k| self.nearest_cast::<true, _>(qs[k].1.0, qs[k].1.1, -max_t, max_t, &always),
-                    |q| q.and_then(|q| q.best).map(|c| self.hit(c, 1.0)),
-                    rs,
-                )
-            },
-        )
+        self.cast_batch::<true>(origins, dirs, -max_t, max_t, |_, _, _| true)
     }
 
     /// [`Bvh::line_hit_filtered`] for every query; `accept(query, triangle, t)` gets the query's
     /// index. Parallel, order preserved. Panics if the slices differ in length.
     pub fn line_hits_filtered(&self, origins: &[DVec3], dirs: &[DVec3], max_t: f64, accept: impl Fn(usize, u32, f64) -> bool + Sync) -> Vec<Option<RayHit>> {
         assert_eq!(origins.len(), dirs.len(), "line_hits_filtered: origins and dirs differ in length");
-        run_batch(
-            origins.len(),
-            |i| origins[i],
-            self.bounds,
-            |i| (origins[i], dirs[i]),
-            |qs, rs| {
-                // One predicate per block position, each knowing its query's index.
-                let accepts: Vec<_> = qs
-                    .iter()
-                    .map(|&(i, _)| {
-                        let accept = &accept;
-                        move |f: u32, t: f64| accept(i, f, t)
-                    })
-                    .collect();
-                self.interleave(
-                    qs.len(),
-                    |k| self.nearest_cast::<true, _>(qs[k].1.0, qs[k].1.1, -max_t, max_t, &accepts[k]),
-                    |q| q.and_then(|q| q.best).map(|c| self.hit(c, 1.0)),
-                    rs,
-                )
-            },
-        )
+        self.cast_batch::<true>(origins, dirs, -max_t, max_t, accept)
+    }
+
+    /// The batch form of [`Bvh::cast`] (`accept(query, triangle, t)`): Morton order, blocks,
+    /// interleaved casts (see the module docs).
+    fn cast_batch<const LINE: bool>(
+        &self,
+        origins: &[DVec3],
+        dirs: &[DVec3],
+        lo: f64,
+        hi: f64,
+        accept: impl Fn(usize, u32, f64) -> bool + Sync,
+    ) -> Vec<Option<RayHit>> {
+        self.run_rays(origins, dirs, |qs, rs| {
+            // One predicate per block position, each knowing its query's index.
+            let accepts: Vec<_> = qs
+                .iter()
+                .map(|&(i, _)| {
+                    let accept = &accept;
+                    move |f: u32, t: f64| accept(i, f, t)
+                })
+                .collect();
+            self.interleave(
+                qs.len(),
+                |k| self.nearest_cast::<LINE, _>(qs[k].1.0, qs[k].1.1, lo, hi, &accepts[k]),
+                |q| q.and_then(|q| q.best).map(|c| self.hit(c, 1.0)),
+                rs,
+            )
+        })
+    }
+
+    /// [`run_batch`] over rays: Morton order of the origins; each block gets `(i, (origin, dir))`.
+    fn run_rays<T: Send + Sync + Copy>(
+        &self,
+        origins: &[DVec3],
+        dirs: &[DVec3],
+        block: impl Fn(&[(usize, (DVec3, DVec3))], &mut [Option<T>]) + Sync,
+    ) -> Vec<Option<T>> {
+        run_batch(origins.len(), |i| origins[i], self.bounds, |i| (origins[i], dirs[i]), block)
     }
 
     /// [`Bvh::line_hit_filtered`] for every query on the calling thread, in the given order
