@@ -75,7 +75,7 @@
 //! largest coordinate magnitude), each child's index and count. A leaf (≤ 8 triangles) has a
 //! 320-byte packet with its corners in `f32`, side by side, for the prefilter. Triangle corners
 //! are copied in leaf order, contiguously, as `f64` (72 bytes per triangle, plus a 4-byte input
-//! index): about 180 bytes per triangle in all. Every result (points, distances, `t`,
+//! index): about 167 bytes per triangle in all on a scan. Every result (points, distances, `t`,
 //! barycentrics) is computed in `f64` from the original coordinates; the `f32` boxes and
 //! packets only decide which triangles to test, and since both tests are conservative (the
 //! boxes strictly contain the `f64` triangles, the slab intervals contain the exact ones, the
@@ -179,15 +179,27 @@ impl Node {
     }
 }
 
-/// The triangles of one leaf: their slots `start .. start + count` in leaf order, and their
-/// corners in `f32` (rounded to nearest), side by side (`v[corner][axis][lane]`), for the
-/// ray casts' prefilter ([`RayPre::candidates`]). Unused lanes are zero.
+/// The corners of one leaf's triangles in `f32` (rounded to nearest), side by side
+/// (`v[corner][axis][lane]`), for the ray casts' prefilter ([`RayPre::candidates`]). Unused
+/// lanes are zero.
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[repr(C, align(64))]
 struct Packet {
     v: [[[f32; WIDTH]; 3]; 3],
-    start: u32,
-    count: u32,
+}
+
+impl Packet {
+    fn new(tris: &[[DVec3; 3]]) -> Packet {
+        let mut p = Packet { v: [[[0.0; WIDTH]; 3]; 3] };
+        for (l, tri) in tris.iter().enumerate() {
+            for (c, v) in tri.iter().enumerate() {
+                for a in 0..3 {
+                    p.v[c][a][l] = v[a] as f32;
+                }
+            }
+        }
+        p
+    }
 }
 
 const _: () = assert!(MAX_LEAF <= WIDTH && MAX_LEAF < 16 && std::mem::size_of::<Packet>() == 320);
@@ -462,18 +474,19 @@ impl BNode {
 /// Writes the node of `kids` (subtrees of the build tree) at `slot` and its descendants after
 /// it, depth-first; returns the depth below `slot`. The inner build node of largest surface
 /// area among the kids is opened into its two children until there are [`WIDTH`] kids or only
-/// leaves (the usual collapse of a binary SAH tree into a wide one).
-fn flatten(mut kids: Vec<&BNode>, slot: usize, nodes: &mut Vec<Node>, packets: &mut Vec<Packet>, pad: f64) -> usize {
+/// leaves (the usual collapse of a binary SAH tree into a wide one). `tris`: the corners in
+/// leaf order, for the leaves' packets.
+fn flatten(mut kids: Vec<&BNode>, slot: usize, nodes: &mut Vec<Node>, packets: &mut Vec<Packet>, tris: &[[DVec3; 3]], pad: f64) -> usize {
     while kids.len() < WIDTH {
         let open = kids
             .iter()
             .enumerate()
-            .filter(|(_, k)| matches!(k, BNode::Inner { .. }))
-            .map(|(i, k)| (i, k.bounds()))
-            .max_by(|(i, (la, ha)), (j, (lb, hb))| half_area(*la, *ha).total_cmp(&half_area(*lb, *hb)).then(j.cmp(i)))
-            .map(|(i, _)| i);
-        let Some(i) = open else { break };
-        let BNode::Inner { kids: grand, .. } = kids[i] else { unreachable!() };
+            .filter_map(|(i, k)| match k {
+                BNode::Inner { lo, hi, kids: grand } => Some((i, half_area(*lo, *hi), grand)),
+                BNode::Leaf { .. } => None,
+            })
+            .max_by(|(i, a, _), (j, b, _)| a.total_cmp(b).then(j.cmp(i)));
+        let Some((i, _, grand)) = open else { break };
         kids.splice(i..=i, [&grand[0], &grand[1]]);
     }
     let mut node = Node::UNUSED;
@@ -489,14 +502,14 @@ fn flatten(mut kids: Vec<&BNode>, slot: usize, nodes: &mut Vec<Node>, packets: &
             BNode::Leaf { start, count, .. } => {
                 node.index[k] = *start as u32;
                 node.count[k] = Child::leaf_count(packets.len(), *count);
-                packets.push(Packet { v: [[[0.0; WIDTH]; 3]; 3], start: *start as u32, count: *count as u32 });
+                packets.push(Packet::new(&tris[*start..*start + *count]));
             }
             BNode::Inner { kids: grand, .. } => {
                 let c = nodes.len();
                 nodes.push(Node::UNUSED);
                 node.index[k] = c as u32;
                 node.count[k] = 0;
-                depth = depth.max(1 + flatten(vec![&grand[0], &grand[1]], c, nodes, packets, pad));
+                depth = depth.max(1 + flatten(vec![&grand[0], &grand[1]], c, nodes, packets, tris, pad));
             }
         }
     }
@@ -745,7 +758,7 @@ impl RayPre {
     /// triangle; that times 1.25 (which also covers the `f64` test's own rounding, ~10⁻⁹ of it)
     /// is the margin `E`. NaN or ∞ anywhere keeps the lane.
     #[inline(always)]
-    fn candidates(&self, p: &Packet) -> u32 {
+    fn candidates(&self, p: &Packet, count: usize) -> u32 {
         let (kx, ky, kz) = (self.kx, self.ky, self.kz);
         let (ox, oy, oz) = (self.o32[kx], self.o32[ky], self.o32[kz]);
         let (sx, sy, e) = (self.sx32, self.sy32, self.e32);
@@ -770,7 +783,7 @@ impl RayPre {
             let pos = u > big || v > big || w > big;
             mask |= (!(neg && pos) as u32) << l;
         }
-        mask & ((1u32 << p.count) - 1)
+        mask & ((1u32 << count) - 1)
     }
 
     /// Parameter intervals `[a, b]` of the line inside each child box of `n`, intersected with
@@ -1028,26 +1041,17 @@ impl Bvh {
 
         let mut idx: Vec<u32> = (0..prims.len() as u32).collect();
         let root = build_rec(&prims, &mut idx, 0, 0);
+        let tris: Vec<[DVec3; 3]> = idx.iter().map(|&k| corners[k as usize]).collect();
+        let ids = idx.iter().map(|&k| orig[k as usize]).collect();
         let mut nodes = Vec::with_capacity(prims.len() / (2 * MAX_LEAF) + 1);
         nodes.push(Node::UNUSED);
         let mut packets = Vec::with_capacity(prims.len() / 4 + 1);
-        let depth = flatten(vec![&root], 0, &mut nodes, &mut packets, pad);
+        let depth = flatten(vec![&root], 0, &mut nodes, &mut packets, &tris, pad);
         assert!(depth < MAX_DEPTH, "Bvh::new: tree depth {depth} exceeds the traversal stack");
         drop(root);
         // Every box lies within the bounds padded by `pad` and rounded outward by two f32 ulps.
         let coord_max = [0, 1, 2].map(|k| (bounds.min[k].abs().max(bounds.max[k].abs()) + pad) * (1.0 + 1e-6));
 
-        let tris: Vec<[DVec3; 3]> = idx.iter().map(|&k| corners[k as usize]).collect();
-        let ids = idx.iter().map(|&k| orig[k as usize]).collect();
-        for p in &mut packets {
-            for (l, tri) in tris[p.start as usize..(p.start + p.count) as usize].iter().enumerate() {
-                for (c, v) in tri.iter().enumerate() {
-                    for a in 0..3 {
-                        p.v[c][a][l] = v[a] as f32;
-                    }
-                }
-            }
-        }
         Bvh { nodes, coord_max, packets, tris, ids, bounds }
     }
 
@@ -1385,11 +1389,10 @@ impl Bvh {
                     }
                     next += 1;
                 }
-                if let Some((k, w)) = slot {
-                    busy = true;
-                    if !w.step(self, stack) {
-                        let k = *k;
-                        let (_, w) = slot.take().expect("slot is busy");
+                let Some((_, w)) = slot else { continue };
+                busy = true;
+                if !w.step(self, stack) {
+                    if let Some((k, w)) = slot.take() {
                         out[k] = done(Some(w.q));
                     }
                 }
@@ -1471,8 +1474,7 @@ impl<Q: CastQuery> Walk<Q> {
                 return true;
             }
         } else {
-            let p = &bvh.packets[cur.packet()];
-            let cand = self.pre.candidates(p);
+            let cand = self.pre.candidates(&bvh.packets[cur.packet()], cur.slots().len());
             if cand != 0 {
                 self.q.leaf(bvh, &self.pre, cur.index as usize, cand);
                 let (lo, hi) = self.q.interval();
@@ -2218,14 +2220,7 @@ mod tests {
                 })
                 .collect();
             let count = rng.random_range(1..=WIDTH);
-            let mut p = Packet { v: [[[0.0; WIDTH]; 3]; 3], start: 0, count: count as u32 };
-            for (l, t) in tris[..count].iter().enumerate() {
-                for c in 0..3 {
-                    for a in 0..3 {
-                        p.v[c][a][l] = t[c][a] as f32;
-                    }
-                }
-            }
+            let p = Packet::new(&tris[..count]);
             // Aim at a corner, an edge point or an interior point of one triangle (the hard
             // cases: the exact test counts edges and corners as inside), from near or far.
             let t = tris[rng.random_range(0..count)];
@@ -2241,7 +2236,7 @@ mod tests {
             }
             let coord_max = [0, 1, 2].map(|a| (offset[a].abs() + 1.0 + scale) * (1.0 + 1e-6));
             let pre = RayPre::new(o, d, coord_max);
-            let cand = pre.candidates(&p);
+            let cand = pre.candidates(&p, count);
             assert_eq!(cand & !((1u32 << count) - 1), 0, "lanes past the count");
             for (l, t) in tris[..count].iter().enumerate() {
                 if pre.triangle(t).is_some() {

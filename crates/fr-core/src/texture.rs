@@ -546,8 +546,9 @@ pub fn synthesize_texture(
             let y_hi = (y_lo + BAND).min(h);
             let n = (y_hi - y_lo) * w;
             let mut o = BandOut { rgba: vec![0; 4 * n], state: vec![TexelState::Empty; n], conf: vec![0; n], owner: vec![u32::MAX; n], closest: 0 };
-            // Rasterise: each texel's surface point and normal (first owner wins).
-            let mut texels: Vec<(usize, usize, usize, DVec3)> = Vec::new();
+            // Rasterise: each texel's surface point and normal (first owner wins); texels with a
+            // normal get a line cast, numbered in `ps` / `ns`.
+            let mut texels: Vec<(usize, usize, usize, DVec3, Option<usize>)> = Vec::new();
             let (mut ps, mut ns) = (Vec::new(), Vec::new());
             for &f in tris {
                 let [ia, ib, ic] = fitted.triangles[f as usize].map(|i| i as usize);
@@ -560,18 +561,19 @@ pub fn synthesize_texture(
                     }
                     o.owner[i] = f;
                     let nrm = (bw.x * na + bw.y * nb + bw.z * nc).normalize_or_zero();
-                    texels.push((i, x, y, nrm));
-                    if nrm != DVec3::ZERO {
+                    let cast_slot = (nrm != DVec3::ZERO).then(|| {
                         ps.push(bw.x * pa + bw.y * pb + bw.z * pc);
                         ns.push(nrm);
-                    }
+                        ps.len() - 1
+                    });
+                    texels.push((i, x, y, nrm, cast_slot));
                 });
             }
             // Cast (the band's lines together, interleaved), then sample.
-            let mut hits = target.cast_many(&ps, &ns, &cast).into_iter();
-            for (i, x, y, nrm) in texels {
+            let hits = target.cast_many(&ps, &ns, &cast);
+            for (i, x, y, nrm, cast_slot) in texels {
                 {
-                    let hit = if nrm == DVec3::ZERO { None } else { hits.next().expect("one cast per texel with a normal") };
+                    let hit = cast_slot.and_then(|k| hits.get(k).copied().flatten());
                     let colour = match &hit {
                         Some((hit, by_closest)) => {
                             let c = if *by_closest {

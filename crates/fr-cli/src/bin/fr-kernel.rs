@@ -229,22 +229,26 @@ struct Timing {
 
 /// Runs `kernel` `repeat` times (at least once) and returns the timing and the last result.
 fn timed<T>(repeat: u32, mut kernel: impl FnMut() -> T) -> (Timing, T) {
-    let mut runs = Vec::new();
-    let mut cpus = Vec::new();
-    let mut last = None;
-    for _ in 0..repeat.max(1) {
-        drop(last.take());
+    let (mut runs, mut cpus) = (Vec::new(), Vec::new());
+    let mut once = || {
         let c = cpu_seconds();
         let t = Instant::now();
-        last = Some(kernel());
+        let r = kernel();
         runs.push(t.elapsed().as_secs_f64());
         cpus.push(cpu_seconds().zip(c).map(|(a, b)| a - b));
+        r
+    };
+    let mut last = once();
+    for _ in 1..repeat {
+        drop(last);
+        last = once();
     }
+    // Run 1 alone, or the median of runs 2.. (run 1 a warm-up).
     let skip = usize::from(runs.len() > 1);
     let mut idx: Vec<usize> = (skip..runs.len()).collect();
     idx.sort_by(|&a, &b| runs[a].total_cmp(&runs[b]));
     let m = idx[idx.len() / 2];
-    (Timing { seconds: runs[m], cpu_seconds: cpus[m], runs }, last.expect("at least one run"))
+    (Timing { seconds: runs[m], cpu_seconds: cpus[m], runs }, last)
 }
 
 /// CPU seconds (user + system, all threads) of this process so far, from `/proc/self/stat`
