@@ -944,32 +944,32 @@ pub(crate) fn run_in_order<Q: Copy + Send, T: Send + Sync + Copy>(
 /// blocks of [`GATHER`]: `gather(i)` reads a query's inputs, for a whole block before any of
 /// its work (so that the scattered reads overlap instead of each stalling its query), then
 /// `block(queries, results)` gets the block's `(i, inputs)` and fills their results (given
-/// `None`), which go straight to their place `i` of the output. Panics if `order` is not a
-/// permutation.
-pub(crate) fn run_blocks<Q: Copy + Send, T: Send + Sync + Copy>(
+/// `R::default()`, e.g. `None`), which go straight to their place `i` of the output. Panics if
+/// `order` is not a permutation.
+pub(crate) fn run_blocks<Q: Copy + Send, R: Copy + Default + Send + Sync>(
     order: &[u32],
     gather: impl Fn(usize) -> Q + Sync,
-    block: impl Fn(&[(usize, Q)], &mut [Option<T>]) + Sync,
-) -> Vec<Option<T>> {
+    block: impl Fn(&[(usize, Q)], &mut [R]) + Sync,
+) -> Vec<R> {
     let n = order.len();
     let mut seen = vec![false; n];
     for &i in order {
         assert!((i as usize) < n && !std::mem::replace(&mut seen[i as usize], true), "run_blocks: order is not a permutation");
     }
     drop(seen);
-    let mut out: Vec<Option<T>> = vec![None; n];
+    let mut out: Vec<R> = vec![R::default(); n];
     let dst = SharedOut(out.as_mut_ptr());
     order.par_chunks(GATHER).for_each_init(
         || (Vec::with_capacity(GATHER), Vec::with_capacity(GATHER)),
-        |(qs, rs): &mut (Vec<(usize, Q)>, Vec<Option<T>>), b| {
+        |(qs, rs): &mut (Vec<(usize, Q)>, Vec<R>), b| {
             qs.clear();
             qs.extend(b.iter().map(|&i| (i as usize, gather(i as usize))));
             rs.clear();
-            rs.resize(qs.len(), None);
+            rs.resize(qs.len(), R::default());
             block(qs, rs);
             for (&(i, _), &r) in qs.iter().zip(rs.iter()) {
                 // SAFETY: `i < n`, and `order` is a permutation, so no other block writes `i`;
-                // `out` outlives the loop and is not read during it; `T: Copy` needs no drop.
+                // `out` outlives the loop and is not read during it; `R: Copy` needs no drop.
                 unsafe { dst.at(i).write(r) };
             }
         },
@@ -995,13 +995,13 @@ impl<T> SharedOut<T> {
 /// queries run in Morton order of their points within `bounds`, so that consecutive queries
 /// on a thread touch the same nodes and triangles (2–3× faster for incoherent input); each
 /// result is unchanged by the order.
-pub(crate) fn run_batch<Q: Copy + Send, T: Send + Sync + Copy>(
+pub(crate) fn run_batch<Q: Copy + Send, R: Copy + Default + Send + Sync>(
     n: usize,
     points: impl Fn(usize) -> DVec3 + Sync,
     bounds: Aabb,
     gather: impl Fn(usize) -> Q + Sync,
-    block: impl Fn(&[(usize, Q)], &mut [Option<T>]) + Sync,
-) -> Vec<Option<T>> {
+    block: impl Fn(&[(usize, Q)], &mut [R]) + Sync,
+) -> Vec<R> {
     assert!(n < u32::MAX as usize, "run_batch: too many queries");
     let order = if n < BATCH_SORT_MIN { (0..n as u32).collect() } else { morton_order(n, points, bounds) };
     run_blocks(&order, gather, block)
@@ -1221,11 +1221,8 @@ impl Bvh {
     pub fn ray_hits_both_ways(&self, origins: &[DVec3], dirs: &[DVec3], t_max: f64) -> Vec<(Option<RayHit>, Option<RayHit>)> {
         assert_eq!(origins.len(), dirs.len(), "ray_hits_both_ways: origins and dirs differ in length");
         self.run_rays(origins, dirs, |qs, rs| {
-            self.interleave(qs.len(), |k| self.both_ways_cast(qs[k].1.0, qs[k].1.1, t_max), |q| Some(q.map_or((None, None), |q| self.both_ways_hits(&q))), rs)
+            self.interleave(qs.len(), |k| self.both_ways_cast(qs[k].1.0, qs[k].1.1, t_max), |q| q.map_or((None, None), |q| self.both_ways_hits(&q)), rs)
         })
-        .into_iter()
-        .map(|r| r.unwrap_or((None, None)))
-        .collect()
     }
 
     /// [`Bvh::line_hit`] for every `(origins[i], dirs[i])`, in parallel, order preserved (large
@@ -1272,12 +1269,12 @@ impl Bvh {
     }
 
     /// [`run_batch`] over rays: Morton order of the origins; each block gets `(i, (origin, dir))`.
-    fn run_rays<T: Send + Sync + Copy>(
+    fn run_rays<R: Copy + Default + Send + Sync>(
         &self,
         origins: &[DVec3],
         dirs: &[DVec3],
-        block: impl Fn(&[(usize, (DVec3, DVec3))], &mut [Option<T>]) + Sync,
-    ) -> Vec<Option<T>> {
+        block: impl Fn(&[(usize, (DVec3, DVec3))], &mut [R]) + Sync,
+    ) -> Vec<R> {
         run_batch(origins.len(), |i| origins[i], self.bounds, |i| (origins[i], dirs[i]), block)
     }
 
