@@ -29,7 +29,7 @@ fi
 
 # 2. fr's binaries, release; copied so that a rebuild during the run cannot swap them.
 #    NO_BUILD=1: use the binaries already in target/release.
-if [[ "${NO_BUILD:-0}" != 1 ]]; then (cd "$ROOT" && cargo build --release -p fr-cli --bins); fi
+if [[ "${NO_BUILD:-0}" != 1 ]]; then (cd "$ROOT" && cargo build --release -p fr-cli -p fr-kernel); fi
 cp "$ROOT/target/release/fr-kernel" "$ROOT/target/release/fr" "$OUT/bin/"
 K="$OUT/bin/fr-kernel"
 

@@ -17,7 +17,7 @@ fuzz_target!(|data: &[u8]| {
     if let Err(e) = fr_core::io::read_markers(&path) {
         fr_fuzz::check_error(&e);
     }
-    if let Err(e) = fr_core::io::read_register_params(&path) {
+    if let Err(e) = fr_core::io::read_params(&path, fr_core::pipeline::RegisterParams::check) {
         fr_fuzz::check_error(&e);
     }
     let csv = fr_fuzz::input_file("csv", data);

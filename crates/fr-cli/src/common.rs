@@ -22,12 +22,25 @@ pub fn usage(msg: impl Into<String>) -> anyhow::Error {
     anyhow::Error::new(UsageError(msg.into()))
 }
 
-/// True when both paths exist and name the same file.
-pub fn same_file(a: &Path, b: &Path) -> bool {
-    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => false,
+pub use fr_core::io::same_file;
+
+/// Joins an error chain into one line, dropping causes already contained in the message before.
+pub fn dedup_chain(parts: &[String]) -> String {
+    let mut out = String::new();
+    for p in parts {
+        if !out.contains(p.as_str()) {
+            if !out.is_empty() {
+                out.push_str(": ");
+            }
+            out.push_str(p);
+        }
     }
+    out
+}
+
+/// An error and its causes on one line ([`dedup_chain`] of the chain's messages as they are).
+pub fn error_chain_line(e: &anyhow::Error) -> String {
+    dedup_chain(&e.chain().map(|c| c.to_string()).collect::<Vec<_>>())
 }
 
 /// Threads rayon uses (`RAYON_NUM_THREADS`, else the available parallelism).

@@ -110,7 +110,7 @@ fn main() -> ExitCode {
         Err(e) => {
             let code = if e.use_stderr() { 2 } else { 0 };
             if code == 2 && std::env::args().any(|a| a == "--json") {
-                let msg = one_line(&e.render().to_string());
+                let msg = collapse_whitespace(&e.render().to_string());
                 let report = common::ErrorReport {
                     kind: "usage",
                     file: None,
@@ -154,7 +154,7 @@ fn main() -> ExitCode {
 /// The error as a report: its kind, file and location from fr-core's typed error when the chain
 /// holds one, the one-line message, every cause.
 fn error_report(e: &anyhow::Error, exit_code: u8, complete_outputs: Vec<String>) -> common::ErrorReport {
-    let causes: Vec<String> = e.chain().map(|c| one_line(&c.to_string())).collect();
+    let causes: Vec<String> = e.chain().map(|c| collapse_whitespace(&c.to_string())).collect();
     let typed = e.chain().find_map(|c| c.downcast_ref::<fr_core::Error>());
     let usage = e.chain().any(|c| c.downcast_ref::<common::UsageError>().is_some());
     common::ErrorReport {
@@ -165,7 +165,7 @@ fn error_report(e: &anyhow::Error, exit_code: u8, complete_outputs: Vec<String>)
         },
         file: typed.map(|t| t.subject()),
         location: typed.and_then(|t| t.location().map(str::to_string)),
-        message: dedup_chain(&causes),
+        message: common::dedup_chain(&causes),
         causes,
         exit_code,
         complete_outputs,
@@ -174,23 +174,10 @@ fn error_report(e: &anyhow::Error, exit_code: u8, complete_outputs: Vec<String>)
 
 /// A message on one line: line breaks and tabs (some libraries' messages carry them) become
 /// spaces, runs of spaces one.
-fn one_line(s: &str) -> String {
+fn collapse_whitespace(s: &str) -> String {
     s.split_whitespace().collect::<Vec<_>>().join(" ")
 }
 
-/// Joins an error chain into one line, dropping causes already contained in the message before.
-fn dedup_chain(parts: &[String]) -> String {
-    let mut out = String::new();
-    for p in parts {
-        if !out.contains(p.as_str()) {
-            if !out.is_empty() {
-                out.push_str(": ");
-            }
-            out.push_str(p);
-        }
-    }
-    out
-}
 
 fn demo(d: &DemoArgs, started: Instant) -> Result<()> {
     let a = |p: &str| -> Result<PathBuf> {

@@ -159,7 +159,7 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
     let read_seconds = t_read.elapsed().as_secs_f64();
 
     let base: RegisterParams = match &args.config {
-        Some(p) => io::read_register_params(p)?,
+        Some(p) => io::read_params(p, RegisterParams::check)?,
         None => RegisterParams::default(),
     };
     let params = RegisterParams { mode: if args.mode == ModeArg::Seed { Mode::Seed } else { Mode::Refined }, ..base };

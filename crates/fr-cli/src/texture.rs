@@ -16,7 +16,7 @@ use fr_core::texture::{self, RgbaImage, TextureParams, TextureReport, TextureTar
 use fr_core::{Mesh, TextureRef};
 use serde::Serialize;
 
-use crate::common::{Run, same_file, usage};
+use crate::common::{Run, error_chain_line, same_file, usage};
 
 /// Texture options of `fr register`.
 #[derive(clap::Args, Debug, Clone)]
@@ -156,23 +156,9 @@ pub fn prepare(target: &Mesh, tgt: &Path, allow_missing: bool) -> Result<Prepare
     };
     match loaded {
         Ok(p) => Ok(p),
-        Err(e) if allow_missing => Ok(Prepared::Skipped(one_line(&e))),
+        Err(e) if allow_missing => Ok(Prepared::Skipped(error_chain_line(&e))),
         Err(e) => Err(e),
     }
-}
-
-fn one_line(e: &anyhow::Error) -> String {
-    let mut out = String::new();
-    for c in e.chain() {
-        let s = c.to_string();
-        if !out.contains(&s) {
-            if !out.is_empty() {
-                out.push_str(": ");
-            }
-            out.push_str(&s);
-        }
-    }
-    out
 }
 
 /// File names written by the texture step.

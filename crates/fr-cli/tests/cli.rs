@@ -330,8 +330,9 @@ fn a_shape_basis_is_fitted_and_reported_and_a_wrong_one_refused() {
     assert!(!bad_out.exists() || std::fs::read_dir(&bad_out).unwrap().next().is_none());
 }
 
-/// The README's first set-up command is `cargo run --release -p fr-cli -- demo`: with a second
-/// binary in the package (fr-kernel), that only works while `default-run` names `fr`.
+/// The README's first set-up command is `cargo run --release -p fr-cli -- demo`: should a second
+/// binary join the package (fr-kernel was one; it is in `bench/fr-kernel` now), that only works
+/// while `default-run` names `fr`.
 #[test]
 fn cargo_run_of_the_package_runs_fr() {
     let manifest = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml")).unwrap();

@@ -39,6 +39,7 @@ use std::path::PathBuf;
 
 use fr_core::animation::RegionSet;
 use fr_core::io::{self, Marker, RegionFile, RegionSpec};
+use fr_core::topology::Edges;
 use glam::DVec3;
 
 /// Vertices per part when an anatomical region is subdivided.
@@ -135,7 +136,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut label = sub;
     clean(&topo, &mut label, sub_names.len(), Some(&parent));
     let names = sub_names;
-    let half = &topo.half;
 
     // Loops.
     let mut regions = Vec::new();
@@ -151,7 +151,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
             for k in 0..3 {
                 let (a, b) = (t[k], t[(k + 1) % 3]);
-                let twin = half.get(&(b, a)).copied();
+                let twin = topo.twin(a, b);
                 if twin.is_none_or(|g| label[g] != r) {
                     if next.insert(a, b).is_some() {
                         return Err(format!("region {name}: pinch vertex {a} left after cleaning").into());
@@ -286,10 +286,10 @@ fn evaluate(mesh: &fr_core::Mesh, dir: &std::path::Path, set: &RegionSet, marker
     Ok(())
 }
 
-/// Triangle adjacency of a mesh.
+/// Triangle adjacency of a mesh: fr-core's edges, each triangle's neighbour across each side,
+/// the triangles around each vertex.
 struct Topo {
-    /// Half-edge (a → b) → triangle.
-    half: HashMap<(u32, u32), usize>,
+    edges: Edges,
     /// Neighbour across each edge of each triangle.
     nbrs: Vec<Vec<Option<usize>>>,
     /// Triangles around each vertex.
@@ -299,20 +299,21 @@ struct Topo {
 
 impl Topo {
     fn new(mesh: &fr_core::Mesh) -> Topo {
-        let mut half: HashMap<(u32, u32), usize> = HashMap::new();
-        for (f, t) in mesh.triangles.iter().enumerate() {
-            for k in 0..3 {
-                half.insert((t[k], t[(k + 1) % 3]), f);
-            }
-        }
-        let nbrs = mesh.triangles.iter().map(|t| (0..3).map(|k| half.get(&(t[(k + 1) % 3], t[k])).copied()).collect()).collect();
+        let edges = Edges::new(mesh.positions.len(), &mesh.triangles);
         let mut vtris: Vec<Vec<usize>> = vec![Vec::new(); mesh.positions.len()];
         for (f, t) in mesh.triangles.iter().enumerate() {
             for &v in t {
                 vtris[v as usize].push(f);
             }
         }
-        Topo { half, nbrs, vtris, triangles: mesh.triangles.clone() }
+        let mut topo = Topo { edges, nbrs: Vec::new(), vtris, triangles: mesh.triangles.clone() };
+        topo.nbrs = mesh.triangles.iter().map(|t| (0..3).map(|k| topo.twin(t[k], t[(k + 1) % 3])).collect()).collect();
+        topo
+    }
+
+    /// The triangle across side `a → b`: the highest one running along `b → a`.
+    fn twin(&self, a: u32, b: u32) -> Option<usize> {
+        self.edges.faces_along(&self.triangles, b, a).last().map(|f| f as usize)
     }
 }
 
@@ -382,7 +383,7 @@ fn clean(topo: &Topo, label: &mut [i32], n: usize, parent: Option<&[i32]>) {
             }
             // 3. Pinch vertices: more than one fan of r's triangles around a vertex.
             for v in 0..topo.vtris.len() {
-                let fans = fans_at(v as u32, &topo.vtris[v], &topo.triangles, label, r, &topo.half);
+                let fans = fans_at(v as u32, &topo.vtris[v], topo, label, r);
                 if fans.len() > 1 {
                     let keep = fans.iter().enumerate().max_by_key(|(i, f)| (f.len(), usize::MAX - i)).map(|(i, _)| i).unwrap_or(0);
                     for (i, fan) in fans.iter().enumerate() {
@@ -427,7 +428,7 @@ fn components(nt: usize, inside: impl Fn(usize) -> bool, nbrs: &[Vec<Option<usiz
 }
 
 /// Fans of label-`r` triangles around vertex `v` (groups connected through edges at `v`).
-fn fans_at(v: u32, tris: &[usize], triangles: &[[u32; 3]], label: &[i32], r: i32, half: &HashMap<(u32, u32), usize>) -> Vec<Vec<usize>> {
+fn fans_at(v: u32, tris: &[usize], topo: &Topo, label: &[i32], r: i32) -> Vec<Vec<usize>> {
     let mine: Vec<usize> = tris.iter().copied().filter(|&f| label[f] == r).collect();
     let mut seen: Vec<bool> = vec![false; mine.len()];
     let mut fans = Vec::new();
@@ -441,13 +442,13 @@ fn fans_at(v: u32, tris: &[usize], triangles: &[[u32; 3]], label: &[i32], r: i32
         while let Some(i) = stack.pop() {
             let f = mine[i];
             fan.push(f);
-            let t = triangles[f];
+            let t = topo.triangles[f];
             for k in 0..3 {
                 let (a, b) = (t[k], t[(k + 1) % 3]);
                 if a != v && b != v {
                     continue;
                 }
-                if let Some(&g) = half.get(&(b, a)) {
+                if let Some(g) = topo.twin(a, b) {
                     if let Some(j) = mine.iter().position(|&x| x == g) {
                         if !seen[j] {
                             seen[j] = true;

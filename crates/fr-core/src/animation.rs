@@ -23,6 +23,9 @@
 //! sample of vertices ([`deformation_jacobians`]): it captures the registration's similarity
 //! (scale *and* rotation) and its smooth non-rigid part, but not the vertex-level noise of a
 //! dense refinement, which per-vertex deformation gradients would amplify.
+//!
+//! **Data** (`data`, re-exported here): the region, marker, trajectory and morph-animation
+//! types with their file-level checks; [`crate::io`] reads and writes them.
 
 use std::time::Instant;
 
@@ -31,8 +34,12 @@ use nalgebra::DMatrix;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::io::{Marker, MorphAnimation, RegionFile, RegionSpec};
+mod data;
+
+pub use data::{Marker, MarkerTrajectories, MorphAnimation, RegionFile, RegionSpec, check_marker_list, check_markers, check_region_file};
+
 use crate::mvc::{MvcRegion, MvcReport};
+use crate::topology::Edges;
 use crate::tps::Tps;
 use crate::{Error, Mesh, Result};
 
@@ -86,7 +93,7 @@ impl RegionSet {
     /// the loop: loops run counter-clockwise seen from outside); no vertex in two interiors, nor
     /// interior to one region and on the boundary of another.
     pub fn new(rest: &Mesh, file: &RegionFile, what: &str) -> Result<RegionSet> {
-        crate::io::check_region_file(file, what)?;
+        check_region_file(file, what)?;
         let n = rest.positions.len();
         let topo = Topology::new(rest);
         let err = |m: String| Error::InvalidRegions { what: what.to_string(), message: m };
@@ -169,28 +176,25 @@ impl RegionSet {
     }
 }
 
-/// Edge and half-edge structure of a mesh, for the region checks.
-struct Topology {
-    /// Undirected edges (a < b).
-    edges: std::collections::HashSet<(u32, u32)>,
-    /// Half-edge (a → b) → triangle.
-    half: std::collections::HashMap<(u32, u32), u32>,
-    /// Triangles around each undirected edge.
-    triangles: Vec<[u32; 3]>,
+/// The rest mesh's adjacency for the region checks: its edges and the triangles they come from.
+struct Topology<'a> {
+    edges: Edges,
+    triangles: &'a [[u32; 3]],
 }
 
-impl Topology {
-    fn new(mesh: &Mesh) -> Topology {
-        let mut edges = std::collections::HashSet::with_capacity(mesh.triangles.len() * 2);
-        let mut half = std::collections::HashMap::with_capacity(mesh.triangles.len() * 3);
-        for (f, t) in mesh.triangles.iter().enumerate() {
-            for k in 0..3 {
-                let (a, b) = (t[k], t[(k + 1) % 3]);
-                edges.insert((a.min(b), a.max(b)));
-                half.entry((a, b)).or_insert(f as u32);
-            }
-        }
-        Topology { edges, half, triangles: mesh.triangles.clone() }
+impl Topology<'_> {
+    fn new(mesh: &Mesh) -> Topology<'_> {
+        Topology { edges: Edges::new(mesh.positions.len(), &mesh.triangles), triangles: &mesh.triangles }
+    }
+
+    /// Whether `a` and `b` share a mesh edge.
+    fn has_edge(&self, a: u32, b: u32) -> bool {
+        self.edges.find(a, b).is_some()
+    }
+
+    /// The lowest triangle whose winding runs along `a → b`.
+    fn half(&self, a: u32, b: u32) -> Option<u32> {
+        self.edges.faces_along(self.triangles, a, b).next()
     }
 }
 
@@ -212,7 +216,7 @@ fn region_interior(topo: &Topology, spec: &RegionSpec, n: usize) -> std::result:
     let mut loop_edges = std::collections::HashSet::with_capacity(m);
     for i in 0..m {
         let (a, b) = (lp[i], lp[(i + 1) % m]);
-        if !topo.edges.contains(&(a.min(b), a.max(b))) {
+        if !topo.has_edge(a, b) {
             return Err(format!(
                 "the boundary loop is not closed along mesh edges: vertices {a} and {b} (loop positions {i} and {}) share no edge",
                 (i + 1) % m
@@ -227,10 +231,10 @@ fn region_interior(topo: &Topology, spec: &RegionSpec, n: usize) -> std::result:
     let mut seeds_r = Vec::new();
     for i in 0..m {
         let (a, b) = (lp[i], lp[(i + 1) % m]);
-        if let Some(&f) = topo.half.get(&(a, b)) {
+        if let Some(f) = topo.half(a, b) {
             seeds_l.push(f);
         }
-        if let Some(&f) = topo.half.get(&(b, a)) {
+        if let Some(f) = topo.half(b, a) {
             seeds_r.push(f);
         }
     }
@@ -247,7 +251,7 @@ fn region_interior(topo: &Topology, spec: &RegionSpec, n: usize) -> std::result:
                 if loop_edges.contains(&(a.min(b), a.max(b))) {
                     continue;
                 }
-                if let Some(&g) = topo.half.get(&(b, a)) {
+                if let Some(g) = topo.half(b, a) {
                     if !seen[g as usize] {
                         seen[g as usize] = true;
                         stack.push(g);
@@ -315,7 +319,7 @@ fn region_interior(topo: &Topology, spec: &RegionSpec, n: usize) -> std::result:
                         let t = topo.triangles[f];
                         (0..3).any(|k| {
                             let (a, b) = (t[k], t[(k + 1) % 3]);
-                            !topo.half.contains_key(&(b, a)) && !loop_edges.contains(&(a.min(b), a.max(b)))
+                            topo.half(b, a).is_none() && !loop_edges.contains(&(a.min(b), a.max(b)))
                         })
                     }
                 })
@@ -666,7 +670,7 @@ pub fn train(
     if regions.vertex_count != n {
         return Err(Error::input("regions", format!("built for {} vertices, the rest mesh has {n}", regions.vertex_count)));
     }
-    crate::io::check_markers(markers, rest, "markers")?;
+    check_markers(markers, rest, "markers")?;
     if markers.is_empty() {
         return Err(Error::input("markers", "no markers"));
     }
@@ -784,7 +788,7 @@ impl Animator {
         if rig.vertex_count != n {
             return Err(Error::input("rig", format!("trained on a rest mesh of {} vertices, this one has {n}", rig.vertex_count)));
         }
-        crate::io::check_markers(&rig.markers, rest, "rig")?;
+        check_markers(&rig.markers, rest, "rig")?;
         if regions.boundary != rig.boundary {
             return Err(Error::input("rig", "its boundary vertex list does not match its regions"));
         }

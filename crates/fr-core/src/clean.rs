@@ -28,6 +28,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::spatial::PointTree;
+use crate::topology::{Buckets, Edges, runs};
 use crate::{Error, Mesh, Result, UvChannel};
 
 /// Parameters of [`clean`].
@@ -133,6 +134,40 @@ pub fn clean(mesh: &Mesh, params: &CleanParams, what: &str) -> Result<Cleaned> {
         report.output_triangles = mesh.triangles.len();
         return Ok(Cleaned { mesh: mesh.clone(), vertex_map: (0..n as u32).map(Some).collect(), report });
     }
+    check_params(params)?;
+    mesh.validate(what)?;
+    // 1. Merge duplicate vertices.
+    let rep = representatives(mesh, params.merge_distance.max(0.0) * mesh.bounds().diagonal());
+    report.merged_vertices = rep.iter().enumerate().filter(|&(i, &r)| r != i as u32).count();
+    // 2. Degenerate and duplicate triangles.
+    let good = good_triangles(mesh, &rep, params.min_quality, &mut report);
+    if good.tris.is_empty() {
+        return Err(Error::mesh(what, format!("every one of its {} triangles is degenerate (zero area, sliver or repeated vertex)", mesh.triangles.len())));
+    }
+    // 3. Pieces: small ones dropped as noise.
+    let pieces = Pieces::of(n, &good.tris, &mesh.positions);
+    report.pieces = pieces.area.len();
+    let kept = pieces.keep_large(good, params.min_piece_area_fraction, &mut report);
+    // Unused vertices dropped.
+    let compact = Compacted::new(mesh, &rep, &kept);
+    report.unreferenced_vertices = compact.unreferenced;
+    let Compacted { positions, mut triangles, mut uv, vertex_map, .. } = compact;
+    // 4. Orientation, 5. edge statistics.
+    let edges = Edges::new(positions.len(), &triangles);
+    if params.orient {
+        report.flipped_triangles = orient(&mut triangles, uv.as_mut(), &edges, &kept.piece, pieces.area.len());
+    }
+    report.non_manifold_edges = edges.iter().filter(|e| e.faces.len() > 2).count();
+    (report.border_loops, report.holes) = border_loops(&positions, &triangles, &edges, &kept.piece, pieces.area.len());
+    report.output_vertices = positions.len();
+    report.output_triangles = triangles.len();
+    let out = Mesh { positions, triangles, uv, texture: mesh.texture.clone() };
+    out.validate(what)?;
+    Ok(Cleaned { mesh: out, vertex_map, report })
+}
+
+/// The parameters' ranges.
+fn check_params(params: &CleanParams) -> Result<()> {
     let ok = |x: f64, hi: f64| x.is_finite() && (0.0..=hi).contains(&x);
     if !(ok(params.merge_distance, 1.0) && ok(params.min_quality, 1.0) && ok(params.min_piece_area_fraction, 1.0)) {
         return Err(Error::input(
@@ -143,13 +178,15 @@ pub fn clean(mesh: &Mesh, params: &CleanParams, what: &str) -> Result<Cleaned> {
             ),
         ));
     }
-    mesh.validate(what)?;
-    let diag = mesh.bounds().diagonal();
+    Ok(())
+}
 
-    // 1. Merge: each vertex → the lowest index within the merge radius (representatives only).
-    // The radius queries run in parallel; the assignment runs in index order, as if sequential.
+/// Merge: each vertex → the lowest index within `radius` (representatives only); with a zero
+/// radius, the lowest index with a bit-identical position. The radius queries run in parallel;
+/// the assignment runs in index order, as if sequential.
+fn representatives(mesh: &Mesh, radius: f64) -> Vec<u32> {
+    let n = mesh.positions.len();
     let mut rep: Vec<u32> = (0..n as u32).collect();
-    let radius = params.merge_distance.max(0.0) * diag;
     if radius > 0.0 {
         let tree = PointTree::new(&mesh.positions);
         let close: Vec<(u32, Vec<u32>)> = (0..n)
@@ -186,17 +223,48 @@ pub fn clean(mesh: &Mesh, params: &CleanParams, what: &str) -> Result<Cleaned> {
             }
         }
     }
-    report.merged_vertices = rep.iter().enumerate().filter(|&(i, &r)| r != i as u32).count();
+    rep
+}
 
-    // 2. Degenerate and duplicate triangles. Each triangle's class is computed in parallel; of
-    // the triangles that pass the first three tests, the lowest-numbered of each vertex set is
-    // kept and the others are duplicates.
-    const REPEATED: u8 = 1;
-    const ZERO_AREA: u8 = 2;
-    const SLIVER: u8 = 3;
-    const DUPLICATE: u8 = 4;
-    let mut class: Vec<u8> = mesh
-        .triangles
+/// Triangle classes of [`good_triangles`].
+const REPEATED: u8 = 1;
+const ZERO_AREA: u8 = 2;
+const SLIVER: u8 = 3;
+const DUPLICATE: u8 = 4;
+
+/// Triangles kept so far: their input indices and their corners (representatives, or pieces'
+/// vertex ids), in input order; after [`Pieces::keep_large`], also each one's piece.
+struct KeptTriangles {
+    faces: Vec<usize>,
+    tris: Vec<[u32; 3]>,
+    piece: Vec<usize>,
+}
+
+/// The triangles that neither repeat a vertex (after merging to `rep`), nor have zero area or
+/// quality below `min_quality`, nor repeat an earlier triangle's vertex set; the counts of each
+/// kind dropped go to `report`.
+fn good_triangles(mesh: &Mesh, rep: &[u32], min_quality: f64, report: &mut CleanReport) -> KeptTriangles {
+    let mut class = triangle_classes(mesh, rep, min_quality);
+    mark_duplicates(mesh, rep, &mut class);
+    let mut kept = KeptTriangles { faces: Vec::with_capacity(mesh.triangles.len()), tris: Vec::with_capacity(mesh.triangles.len()), piece: Vec::new() };
+    for (f, t) in mesh.triangles.iter().enumerate() {
+        match class[f] {
+            REPEATED => report.repeated_vertex_triangles += 1,
+            ZERO_AREA => report.zero_area_triangles += 1,
+            SLIVER => report.sliver_triangles += 1,
+            DUPLICATE => report.duplicate_triangles += 1,
+            _ => {
+                kept.faces.push(f);
+                kept.tris.push(t.map(|i| rep[i as usize]));
+            }
+        }
+    }
+    kept
+}
+
+/// Each triangle's class (0 good, [`REPEATED`], [`ZERO_AREA`], [`SLIVER`]), in parallel.
+fn triangle_classes(mesh: &Mesh, rep: &[u32], min_quality: f64) -> Vec<u8> {
+    mesh.triangles
         .par_iter()
         .with_min_len(4096)
         .map(|t| {
@@ -207,274 +275,176 @@ pub fn clean(mesh: &Mesh, params: &CleanParams, what: &str) -> Result<Cleaned> {
             let q = triangle_quality(mesh.positions[t[0] as usize], mesh.positions[t[1] as usize], mesh.positions[t[2] as usize]);
             if q <= 0.0 {
                 ZERO_AREA
-            } else if q < params.min_quality {
+            } else if q < min_quality {
                 SLIVER
             } else {
                 0
             }
         })
-        .collect();
-    {
-        // Sorted vertex sets, bucketed by their lowest vertex (a counting sort), each bucket
-        // sorted by (middle, highest, triangle).
-        let sorted_key = |f: usize| {
-            let mut k = mesh.triangles[f].map(|i| rep[i as usize]);
-            k.sort_unstable();
-            k
-        };
-        let candidates = (0..mesh.triangles.len()).filter(|&f| class[f] == 0);
-        let buckets = Buckets::new(n, candidates.map(|f| (sorted_key(f)[0], f as u32)));
-        let mut keyed: Vec<(u32, u32, u32)> = buckets
-            .items
-            .par_iter()
-            .with_min_len(4096)
-            .map(|&f| {
-                let k = sorted_key(f as usize);
-                (k[1], k[2], f)
-            })
-            .collect();
-        buckets.sort_each(&mut keyed);
-        let mut dups = Vec::new();
-        for b in 0..n {
-            let r = buckets.range(b);
-            for w in keyed[r].windows(2) {
-                if (w[0].0, w[0].1) == (w[1].0, w[1].1) {
-                    dups.push(w[1].2);
-                }
-            }
-        }
-        for f in dups {
-            class[f as usize] = DUPLICATE;
-        }
-    }
-    let mut keep: Vec<usize> = Vec::with_capacity(mesh.triangles.len());
-    let mut tris: Vec<[u32; 3]> = Vec::with_capacity(mesh.triangles.len());
-    for (f, t) in mesh.triangles.iter().enumerate() {
-        match class[f] {
-            REPEATED => report.repeated_vertex_triangles += 1,
-            ZERO_AREA => report.zero_area_triangles += 1,
-            SLIVER => report.sliver_triangles += 1,
-            DUPLICATE => report.duplicate_triangles += 1,
-            _ => {
-                keep.push(f);
-                tris.push(t.map(|i| rep[i as usize]));
-            }
-        }
-    }
-    drop(class);
-    if tris.is_empty() {
-        return Err(Error::mesh(what, format!("every one of its {} triangles is degenerate (zero area, sliver or repeated vertex)", mesh.triangles.len())));
-    }
+        .collect()
+}
 
-    // 3. Pieces: union-find over triangles sharing a vertex.
-    let mut parent: Vec<u32> = (0..n as u32).collect();
-    fn find(parent: &mut [u32], mut x: u32) -> u32 {
-        while parent[x as usize] != x {
-            let g = parent[parent[x as usize] as usize];
-            parent[x as usize] = g;
-            x = g;
-        }
-        x
-    }
-    for t in &tris {
-        let a = find(&mut parent, t[0]);
-        for &v in &t[1..] {
-            let b = find(&mut parent, v);
-            if a != b {
-                let (lo, hi) = if a < b { (a, b) } else { (b, a) };
-                parent[hi as usize] = lo;
-            }
-        }
-    }
-    // Pieces are numbered in the order their first triangle comes; areas are summed in
-    // triangle order.
-    let areas: Vec<f64> = tris
+/// Of the good triangles (class 0), the lowest-numbered of each vertex set is kept and the
+/// others are marked [`DUPLICATE`]: sorted vertex sets, bucketed by their lowest vertex (a
+/// counting sort), each bucket sorted by (middle, highest, triangle).
+fn mark_duplicates(mesh: &Mesh, rep: &[u32], class: &mut [u8]) {
+    let n = mesh.positions.len();
+    let sorted_key = |f: usize| {
+        let mut k = mesh.triangles[f].map(|i| rep[i as usize]);
+        k.sort_unstable();
+        k
+    };
+    let candidates = (0..mesh.triangles.len()).filter(|&f| class[f] == 0);
+    let buckets = Buckets::new(n, candidates.map(|f| (sorted_key(f)[0], f as u32)));
+    let mut keyed: Vec<(u32, u32, u32)> = buckets
+        .items
         .par_iter()
         .with_min_len(4096)
-        .map(|t| {
-            let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
-            0.5 * (b - a).cross(c - a).length()
+        .map(|&f| {
+            let k = sorted_key(f as usize);
+            (k[1], k[2], f)
         })
         .collect();
-    let mut piece_of_root: Vec<u32> = vec![u32::MAX; n];
-    let mut piece_area: Vec<f64> = Vec::new();
-    let mut tri_piece: Vec<usize> = Vec::with_capacity(tris.len());
-    for (t, &area) in tris.iter().zip(&areas) {
-        let root = find(&mut parent, t[0]) as usize;
-        if piece_of_root[root] == u32::MAX {
-            piece_of_root[root] = piece_area.len() as u32;
-            piece_area.push(0.0);
-        }
-        let p = piece_of_root[root] as usize;
-        piece_area[p] += area;
-        tri_piece.push(p);
-    }
-    drop((areas, piece_of_root, parent));
-    report.pieces = piece_area.len();
-    let largest = piece_area.iter().cloned().fold(0.0, f64::max);
-    let keep_piece: Vec<bool> = piece_area.iter().map(|&a| a >= params.min_piece_area_fraction * largest).collect();
-    report.dropped_pieces = keep_piece.iter().filter(|&&k| !k).count();
-    let mut kept_faces: Vec<usize> = Vec::with_capacity(tris.len());
-    let mut kept_tris: Vec<[u32; 3]> = Vec::with_capacity(tris.len());
-    let mut kept_piece: Vec<usize> = Vec::with_capacity(tris.len());
-    for ((&f, &t), &p) in keep.iter().zip(&tris).zip(&tri_piece) {
-        if keep_piece[p] {
-            kept_faces.push(f);
-            kept_tris.push(t);
-            kept_piece.push(p);
-        } else {
-            report.dropped_piece_triangles += 1;
-        }
-    }
-    drop((keep, tris, tri_piece));
-
-    // Compact the vertices: used representatives, in input order.
-    let mut used = vec![false; n];
-    for t in &kept_tris {
-        for &v in t {
-            used[v as usize] = true;
-        }
-    }
-    let mut new_id: Vec<Option<u32>> = vec![None; n];
-    let mut positions = Vec::new();
-    for i in 0..n {
-        if used[i] {
-            new_id[i] = Some(positions.len() as u32);
-            positions.push(mesh.positions[i]);
-        }
-    }
-    let vertex_map: Vec<Option<u32>> = (0..n).map(|i| new_id[rep[i] as usize]).collect();
-    report.unreferenced_vertices = (0..n).filter(|&i| rep[i] == i as u32 && !used[i]).count();
-    let mut triangles: Vec<[u32; 3]> = kept_tris.iter().map(|t| t.map(|v| new_id[v as usize].unwrap_or(0))).collect();
-    drop((kept_tris, new_id, used, rep));
-    let mut uv = mesh.uv.as_ref().map(|uv| UvChannel { coords: uv.coords.clone(), triangles: kept_faces.iter().map(|&f| uv.triangles[f]).collect() });
-
-    // 4. Orientation, 5. edge statistics.
-    let edges = Edges::new(positions.len(), &triangles);
-    if params.orient {
-        let flip = orientation_flips(&triangles, &edges, &kept_piece, piece_area.len());
-        for (f, &fl) in flip.iter().enumerate() {
-            if fl {
-                triangles[f].swap(1, 2);
-                if let Some(uv) = uv.as_mut() {
-                    uv.triangles[f].swap(1, 2);
-                }
-                report.flipped_triangles += 1;
+    buckets.sort_each(&mut keyed);
+    let mut dups = Vec::new();
+    for b in 0..n {
+        let r = buckets.range(b);
+        for w in keyed[r].windows(2) {
+            if (w[0].0, w[0].1) == (w[1].0, w[1].1) {
+                dups.push(w[1].2);
             }
         }
     }
-    report.non_manifold_edges = edges.iter().filter(|e| e.faces.len() > 2).count();
-    let (loops, holes) = border_loops(&positions, &triangles, &edges, &kept_piece, piece_area.len());
-    report.border_loops = loops;
-    report.holes = holes;
-    report.output_vertices = positions.len();
-    report.output_triangles = triangles.len();
-    let out = Mesh { positions, triangles, uv, texture: mesh.texture.clone() };
-    out.validate(what)?;
-    Ok(Cleaned { mesh: out, vertex_map, report })
+    for f in dups {
+        class[f as usize] = DUPLICATE;
+    }
 }
 
-/// Items grouped by a vertex id (a counting sort, stable: each bucket keeps the input order).
-struct Buckets {
-    start: Vec<u32>,
-    items: Vec<u32>,
+/// Connected pieces of a triangle list (triangles sharing a vertex), numbered in the order their
+/// first triangle comes: each triangle's piece and each piece's area (summed in triangle order).
+struct Pieces {
+    tri_piece: Vec<usize>,
+    area: Vec<f64>,
 }
 
-impl Buckets {
-    /// `pairs`: (bucket in 0..n, item).
-    fn new(n: usize, pairs: impl Iterator<Item = (u32, u32)> + Clone) -> Buckets {
-        let mut start = vec![0u32; n + 1];
-        for (b, _) in pairs.clone() {
-            start[b as usize + 1] += 1;
+impl Pieces {
+    /// Union-find over the `n` vertices of `tris`.
+    fn of(n: usize, tris: &[[u32; 3]], positions: &[DVec3]) -> Pieces {
+        let mut parent: Vec<u32> = (0..n as u32).collect();
+        fn find(parent: &mut [u32], mut x: u32) -> u32 {
+            while parent[x as usize] != x {
+                let g = parent[parent[x as usize] as usize];
+                parent[x as usize] = g;
+                x = g;
+            }
+            x
         }
+        for t in tris {
+            let a = find(&mut parent, t[0]);
+            for &v in &t[1..] {
+                let b = find(&mut parent, v);
+                if a != b {
+                    let (lo, hi) = if a < b { (a, b) } else { (b, a) };
+                    parent[hi as usize] = lo;
+                }
+            }
+        }
+        let areas: Vec<f64> = tris
+            .par_iter()
+            .with_min_len(4096)
+            .map(|t| {
+                let [a, b, c] = t.map(|i| positions[i as usize]);
+                0.5 * (b - a).cross(c - a).length()
+            })
+            .collect();
+        let mut piece_of_root: Vec<u32> = vec![u32::MAX; n];
+        let mut p = Pieces { tri_piece: Vec::with_capacity(tris.len()), area: Vec::new() };
+        for (t, &area) in tris.iter().zip(&areas) {
+            let root = find(&mut parent, t[0]) as usize;
+            if piece_of_root[root] == u32::MAX {
+                piece_of_root[root] = p.area.len() as u32;
+                p.area.push(0.0);
+            }
+            let k = piece_of_root[root] as usize;
+            p.area[k] += area;
+            p.tri_piece.push(k);
+        }
+        p
+    }
+
+    /// The triangles of `kept` (those this was made of) whose piece has at least `fraction` of
+    /// the largest piece's area, with their piece; the dropped counts go to `report`.
+    fn keep_large(&self, kept: KeptTriangles, fraction: f64, report: &mut CleanReport) -> KeptTriangles {
+        let largest = self.area.iter().cloned().fold(0.0, f64::max);
+        let keep_piece: Vec<bool> = self.area.iter().map(|&a| a >= fraction * largest).collect();
+        report.dropped_pieces = keep_piece.iter().filter(|&&k| !k).count();
+        let cap = kept.tris.len();
+        let mut out = KeptTriangles { faces: Vec::with_capacity(cap), tris: Vec::with_capacity(cap), piece: Vec::with_capacity(cap) };
+        for ((&f, &t), &p) in kept.faces.iter().zip(&kept.tris).zip(&self.tri_piece) {
+            if keep_piece[p] {
+                out.faces.push(f);
+                out.tris.push(t);
+                out.piece.push(p);
+            } else {
+                report.dropped_piece_triangles += 1;
+            }
+        }
+        out
+    }
+}
+
+/// The kept triangles on the used representatives only, renumbered in input order.
+struct Compacted {
+    positions: Vec<DVec3>,
+    triangles: Vec<[u32; 3]>,
+    uv: Option<UvChannel>,
+    /// Input vertex → output vertex.
+    vertex_map: Vec<Option<u32>>,
+    /// Representatives no kept triangle uses.
+    unreferenced: usize,
+}
+
+impl Compacted {
+    fn new(mesh: &Mesh, rep: &[u32], kept: &KeptTriangles) -> Compacted {
+        let n = mesh.positions.len();
+        let mut used = vec![false; n];
+        for t in &kept.tris {
+            for &v in t {
+                used[v as usize] = true;
+            }
+        }
+        let mut new_id: Vec<Option<u32>> = vec![None; n];
+        let mut positions = Vec::new();
         for i in 0..n {
-            start[i + 1] += start[i];
-        }
-        let mut fill = start.clone();
-        let mut items = vec![0u32; start[n] as usize];
-        for (b, x) in pairs {
-            items[fill[b as usize] as usize] = x;
-            fill[b as usize] += 1;
-        }
-        Buckets { start, items }
-    }
-
-    fn range(&self, b: usize) -> std::ops::Range<usize> {
-        self.start[b] as usize..self.start[b + 1] as usize
-    }
-
-    /// Sorts each bucket's part of `values` (one value per item, in item order).
-    fn sort_each<T: Ord + Send>(&self, values: &mut [T]) {
-        for b in 0..self.start.len() - 1 {
-            values[self.range(b)].sort_unstable();
-        }
-    }
-}
-
-/// One undirected edge and the triangles using it, in triangle order.
-struct Edge<'a> {
-    lo: u32,
-    hi: u32,
-    faces: &'a [u32],
-}
-
-/// The undirected edges of a triangle list, sorted by (lo, hi), each with the triangles using it
-/// in triangle order; and, for each triangle side k (the edge t[k] → t[k+1]), its edge id.
-struct Edges {
-    /// (lo, hi) of each edge.
-    ends: Vec<(u32, u32)>,
-    /// Edge e's triangles: `faces[start[e]..start[e + 1]]`.
-    start: Vec<u32>,
-    faces: Vec<u32>,
-    /// Edge id of each triangle side.
-    side: Vec<[u32; 3]>,
-}
-
-impl Edges {
-    fn new(n: usize, triangles: &[[u32; 3]]) -> Edges {
-        // Sides bucketed by their lower vertex (in triangle order), then each bucket sorted by
-        // (higher vertex, triangle): the order of a sort by (lo, hi, triangle).
-        let sides = triangles.iter().enumerate().flat_map(|(f, t)| (0..3).map(move |k| (t[k].min(t[(k + 1) % 3]), (3 * f + k) as u32)));
-        let buckets = Buckets::new(n, sides);
-        let other = |s: u32| {
-            let (f, k) = (s as usize / 3, s as usize % 3);
-            let t = triangles[f];
-            t[k].max(t[(k + 1) % 3])
-        };
-        let mut sorted: Vec<(u32, u32)> = buckets.items.par_iter().with_min_len(4096).map(|&s| (other(s), s)).collect();
-        buckets.sort_each(&mut sorted);
-        let mut ends = Vec::with_capacity(triangles.len() * 3 / 2 + 16);
-        let mut start = Vec::with_capacity(triangles.len() * 3 / 2 + 17);
-        let mut faces = Vec::with_capacity(triangles.len() * 3);
-        let mut side = vec![[0u32; 3]; triangles.len()];
-        for lo in 0..n {
-            let v = &sorted[buckets.range(lo)];
-            for (i, &(hi, s)) in v.iter().enumerate() {
-                if i == 0 || v[i - 1].0 != hi {
-                    ends.push((lo as u32, hi));
-                    start.push(faces.len() as u32);
-                }
-                faces.push(s / 3);
-                side[s as usize / 3][s as usize % 3] = ends.len() as u32 - 1;
+            if used[i] {
+                new_id[i] = Some(positions.len() as u32);
+                positions.push(mesh.positions[i]);
             }
         }
-        start.push(faces.len() as u32);
-        Edges { ends, start, faces, side }
-    }
-
-    fn get(&self, e: u32) -> Edge<'_> {
-        let (lo, hi) = self.ends[e as usize];
-        Edge { lo, hi, faces: &self.faces[self.start[e as usize] as usize..self.start[e as usize + 1] as usize] }
-    }
-
-    fn iter(&self) -> impl Iterator<Item = Edge<'_>> + '_ {
-        (0..self.ends.len() as u32).map(|e| self.get(e))
+        Compacted {
+            vertex_map: (0..n).map(|i| new_id[rep[i] as usize]).collect(),
+            unreferenced: (0..n).filter(|&i| rep[i] == i as u32 && !used[i]).count(),
+            triangles: kept.tris.iter().map(|t| t.map(|v| new_id[v as usize].unwrap_or(0))).collect(),
+            uv: mesh.uv.as_ref().map(|uv| UvChannel { coords: uv.coords.clone(), triangles: kept.faces.iter().map(|&f| uv.triangles[f]).collect() }),
+            positions,
+        }
     }
 }
 
-/// True when triangle `t` runs along the edge a → b (in its own winding).
-fn runs(t: &[u32; 3], a: u32, b: u32) -> bool {
-    (0..3).any(|k| t[k] == a && t[(k + 1) % 3] == b)
+/// Flips the triangles (and their UV triangles) that [`orientation_flips`] picks; returns how many.
+fn orient(triangles: &mut [[u32; 3]], mut uv: Option<&mut UvChannel>, edges: &Edges, piece: &[usize], pieces: usize) -> usize {
+    let flip = orientation_flips(triangles, edges, piece, pieces);
+    let mut flipped = 0;
+    for (f, &fl) in flip.iter().enumerate() {
+        if fl {
+            triangles[f].swap(1, 2);
+            if let Some(uv) = uv.as_mut() {
+                uv.triangles[f].swap(1, 2);
+            }
+            flipped += 1;
+        }
+    }
+    flipped
 }
 
 /// Which triangles to flip so that neighbours across manifold edges wind consistently: breadth
@@ -503,7 +473,7 @@ fn orientation_flips(triangles: &[[u32; 3]], edges: &Edges, piece: &[usize], pie
                 if flip[f as usize] {
                     std::mem::swap(&mut a, &mut b);
                 }
-                let fs = edges.get(edges.side[f as usize][k]).faces;
+                let fs = edges.get(edges.side(f as usize, k)).faces;
                 if fs.len() != 2 {
                     continue;
                 }

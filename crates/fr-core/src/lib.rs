@@ -30,8 +30,10 @@
 pub mod align;
 pub mod animation;
 pub mod basis;
+pub mod batch;
 pub mod bvh;
 pub mod clean;
+mod cpu;
 pub mod error;
 pub mod icp;
 pub mod io;
@@ -47,6 +49,7 @@ pub mod spatial;
 #[cfg(test)]
 mod testing;
 pub mod texture;
+pub mod topology;
 pub mod tps;
 
 pub use error::{Error, Result};

@@ -141,7 +141,7 @@ impl Lu {
 /// (four rows of `U₁₂` per pass over `row`: the same operations as one pass per `r`).
 fn update_row(row: &mut [f64], u12: &[f64], n: usize, kb: usize, ke: usize) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
+    if crate::cpu::has_avx2() {
         // SAFETY: AVX2 was detected.
         return unsafe { update_row_avx2(row, u12, n, kb, ke) };
     }

@@ -6,9 +6,9 @@
 //! the glTF reader and writer flip v.
 
 use glam::{DVec2, DVec3};
-use rayon::prelude::*;
 use std::path::PathBuf;
 
+use crate::topology::Edges;
 use crate::{Error, Result};
 
 /// Axis-aligned bounding box.
@@ -141,45 +141,12 @@ impl Mesh {
     /// Vertices on the mesh border: endpoints of edges used by exactly one triangle
     /// (edges used by three or more triangles, non-manifold, count as border too).
     pub fn border_vertices(&self) -> Vec<bool> {
-        let mut edges: Vec<(u32, u32)> = Vec::with_capacity(self.triangles.len() * 3);
-        for t in &self.triangles {
-            for k in 0..3 {
-                let (a, b) = (t[k], t[(k + 1) % 3]);
-                edges.push((a.min(b), a.max(b)));
-            }
-        }
-        edges.par_sort_unstable();
-        let mut border = vec![false; self.positions.len()];
-        let mut i = 0;
-        while i < edges.len() {
-            let mut j = i + 1;
-            while j < edges.len() && edges[j] == edges[i] {
-                j += 1;
-            }
-            if j - i != 2 {
-                border[edges[i].0 as usize] = true;
-                border[edges[i].1 as usize] = true;
-            }
-            i = j;
-        }
-        border
+        Edges::new(self.positions.len(), &self.triangles).border_vertices(self.positions.len())
     }
 
     /// Vertex adjacency (sorted, deduplicated neighbour lists).
     pub fn vertex_neighbors(&self) -> Vec<Vec<u32>> {
-        let mut nb = vec![Vec::new(); self.positions.len()];
-        for t in &self.triangles {
-            for k in 0..3 {
-                let (a, b) = (t[k], t[(k + 1) % 3]);
-                nb[a as usize].push(b);
-                nb[b as usize].push(a);
-            }
-        }
-        for l in &mut nb {
-            l.sort_unstable();
-            l.dedup();
-        }
-        nb
+        Edges::new(self.positions.len(), &self.triangles).vertex_neighbors(self.positions.len())
     }
 
     /// Total surface area.

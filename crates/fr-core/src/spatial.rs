@@ -6,8 +6,8 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
 use crate::Aabb;
-pub use crate::bvh::morton_order;
-use crate::bvh::run_in_order;
+pub use crate::batch::morton_order;
+use crate::batch::run_in_order;
 
 /// An immutable k-d tree over a point set.
 pub struct PointTree {
@@ -45,7 +45,10 @@ impl PointTree {
     }
 
     /// Nearest point of every query, in parallel, order preserved. Large batches run in Morton
-    /// order of the queries internally (cache-friendly; the results are the same).
+    /// order of the queries internally (cache-friendly; the results are the same). Benchmarks
+    /// only (cargo feature `bench-api`): the pipeline keeps its order across ICP iterations
+    /// ([`PointTree::nearest_in_order`]).
+    #[cfg(any(test, feature = "bench-api"))]
     pub fn nearest_batch(&self, ps: &[DVec3]) -> Vec<Option<(u32, f64)>> {
         if ps.len() < 2048 {
             return ps.par_iter().with_min_len(256).map(|&p| self.nearest(p)).collect();

@@ -47,7 +47,7 @@ use image::Rgba;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::bvh::{Bvh, RayHit};
+use crate::bvh::{Bvh, ClosestPoint, RayHit};
 use crate::mesh::UvChannel;
 
 use crate::{Error, Mesh, Result};
@@ -143,6 +143,50 @@ impl Default for TextureParams {
     }
 }
 
+/// Where a query (a fitted vertex's or a texel's line along its normal) met the target: a
+/// point on a target triangle, found along the line or, failing that, as the closest point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TargetHit {
+    /// The point on the target.
+    pub point: DVec3,
+    /// Index of the target triangle.
+    pub triangle: u32,
+    /// Barycentric coordinates `(w0, w1, w2)` of `point` w.r.t. the triangle's corners.
+    pub barycentric: DVec3,
+    /// How it was found.
+    pub found: Found,
+}
+
+/// How a [`TargetHit`] was found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Found {
+    /// Along the line: `t` is the signed line parameter, target units along the unit normal.
+    Line {
+        /// The line parameter of the hit.
+        t: f64,
+    },
+    /// The closest target point (the fallback, [`CastParams::closest_fallback`]).
+    Closest {
+        /// Distance from the query point, target units.
+        distance: f64,
+    },
+}
+
+impl TargetHit {
+    fn line(h: RayHit) -> TargetHit {
+        TargetHit { point: h.point, triangle: h.triangle, barycentric: h.barycentric, found: Found::Line { t: h.t } }
+    }
+
+    fn closest(cp: ClosestPoint) -> TargetHit {
+        TargetHit { point: cp.point, triangle: cp.triangle, barycentric: cp.barycentric, found: Found::Closest { distance: cp.distance } }
+    }
+
+    /// True for a closest-point fallback.
+    pub fn is_closest(&self) -> bool {
+        matches!(self.found, Found::Closest { .. })
+    }
+}
+
 /// The target side of a transfer: the scan, its BVH, its face normals and UVs.
 pub struct TextureTarget<'a> {
     mesh: &'a Mesh,
@@ -186,9 +230,9 @@ impl<'a> TextureTarget<'a> {
 
     /// Per line `origins[k] + t·normals[k]` (`normals[k]` unit, not zero): the nearest accepted
     /// hit with `|t| ≤ max_t`; else, with `closest_abs`, the closest target point within that
-    /// distance (`t` = its distance; the flag is true). On the calling thread, in order
-    /// (coherent queries, e.g. one band of texels; the line casts are interleaved).
-    fn cast_many(&self, origins: &[DVec3], normals: &[DVec3], c: &Cast) -> Vec<Option<(RayHit, bool)>> {
+    /// distance. On the calling thread, in order (coherent queries, e.g. one band of texels; the
+    /// line casts are interleaved).
+    fn cast_many(&self, origins: &[DVec3], normals: &[DVec3], c: &Cast) -> Vec<Option<TargetHit>> {
         let lines = match c.cos_min {
             None => self.bvh.line_hits_filtered_here(origins, normals, c.max_t, |_, _, _| true),
             Some(cm) => self.bvh.line_hits_filtered_here(origins, normals, c.max_t, |f, _, n| self.face_normals[f as usize].dot(n) >= cm),
@@ -197,22 +241,20 @@ impl<'a> TextureTarget<'a> {
             .into_iter()
             .zip(origins)
             .map(|(line, &o)| match line {
-                Some(h) => Some((h, false)),
+                Some(h) => Some(TargetHit::line(h)),
                 None => self.closest_fallback(o, c),
             })
             .collect()
     }
 
-    /// The closest target point within `c.closest_abs` (when set) as a hit (`t` = its distance;
-    /// the flag is true).
-    fn closest_fallback(&self, origin: DVec3, c: &Cast) -> Option<(RayHit, bool)> {
-        let cp = self.bvh.closest_point(origin, c.closest_abs?)?;
-        Some((RayHit { t: cp.distance, point: cp.point, triangle: cp.triangle, barycentric: cp.barycentric }, true))
+    /// The closest target point within `c.closest_abs` (when set).
+    fn closest_fallback(&self, origin: DVec3, c: &Cast) -> Option<TargetHit> {
+        Some(TargetHit::closest(self.bvh.closest_point(origin, c.closest_abs?)?))
     }
 
     /// Target texture coordinate of a hit (the target's own UV indices).
     #[inline]
-    pub fn hit_uv(&self, hit: &RayHit) -> DVec2 {
+    pub fn hit_uv(&self, hit: &TargetHit) -> DVec2 {
         let [a, b, c] = self.uv.triangles[hit.triangle as usize];
         let w = hit.barycentric;
         w.x * self.uv.coords[a as usize] + w.y * self.uv.coords[b as usize] + w.z * self.uv.coords[c as usize]
@@ -220,7 +262,7 @@ impl<'a> TextureTarget<'a> {
 
     /// Cosine of the angle between the query normal and the hit triangle's normal.
     #[inline]
-    fn agreement(&self, hit: &RayHit, normal: DVec3) -> f64 {
+    fn agreement(&self, hit: &TargetHit, normal: DVec3) -> f64 {
         self.face_normals[hit.triangle as usize].dot(normal)
     }
 }
@@ -245,9 +287,8 @@ pub struct VertexUvs {
     pub uv: Vec<DVec2>,
     /// Face-area mask: true where the cast hit the target.
     pub face_area: Vec<bool>,
-    /// The hit per vertex (`t` signed, in target units along the unit normal; for a
-    /// closest-point fallback the distance).
-    pub hits: Vec<Option<RayHit>>,
+    /// The hit per vertex (along its line, or the closest-point fallback).
+    pub hits: Vec<Option<TargetHit>>,
     /// True where the hit is a closest-point fallback ([`CastParams::closest_fallback`]).
     pub closest: Vec<bool>,
     /// Fraction of vertices with a hit (line or fallback).
@@ -286,12 +327,12 @@ pub fn transfer_vertex_uvs(fitted: &Mesh, target: &TextureTarget, params: &CastP
     let n_line = lines.iter().filter(|h| h.is_some()).count();
     let misses: Vec<usize> = (0..lines.len()).filter(|&i| lines[i].is_none()).collect();
     let mut closest = vec![false; lines.len()];
-    let mut hits = lines;
+    let mut hits: Vec<Option<TargetHit>> = lines.into_iter().map(|h| h.map(TargetHit::line)).collect();
     if let Some(cd) = c.closest_abs {
         let pts: Vec<DVec3> = misses.iter().map(|&i| fitted.positions[i]).collect();
         for (&i, cp) in misses.iter().zip(target.bvh.closest_points(&pts, cd)) {
             if let Some(cp) = cp {
-                hits[i] = Some(RayHit { t: cp.distance, point: cp.point, triangle: cp.triangle, barycentric: cp.barycentric });
+                hits[i] = Some(TargetHit::closest(cp));
                 closest[i] = true;
             }
         }
@@ -490,6 +531,52 @@ pub fn synthesize_texture(
     params: &TextureParams,
 ) -> Result<SynthesizedTexture> {
     let t0 = Instant::now();
+    let suv = check_synthesis_inputs(fitted, target_texture, params)?;
+    let (w, h) = (params.width as usize, params.height as usize);
+    let pass = CastPass {
+        fitted,
+        normals: fitted.vertex_normals(),
+        target,
+        cast: Cast::new(&params.cast, target.diagonal),
+        sampler: Sampler::new(target_texture, params.island_aware_sampling.then_some(target.uv)),
+        fallback: source_texture.filter(|t| params.fallback_to_source && t.width() > 0 && t.height() > 0).map(|t| Sampler::new(t, None)),
+        pix: suv.triangles.iter().map(|t| t.map(|i| uv_to_pixel(suv.coords[i as usize], w, h))).collect(),
+        w,
+        h,
+    };
+    let bands = pass.bands();
+    let mut raster = Raster::join(bands.par_iter().enumerate().map(|(b, tris)| pass.band(b, tris)).collect(), w * h);
+    let cast_seconds = t0.elapsed().as_secs_f64();
+
+    let t_fill = Instant::now();
+    let filled = raster.fill_uncovered(w, h);
+    let padded = raster.pad(params.padding, w, h);
+    let fill_seconds = t_fill.elapsed().as_secs_f64();
+
+    let count = |st: TexelState| raster.states.iter().filter(|&&s| s == st).count() as u64;
+    let (covered, fallback_n) = (count(TexelState::Covered), count(TexelState::Fallback));
+    let layout_texels = covered + fallback_n + filled;
+    let report = TextureReport {
+        width: params.width,
+        height: params.height,
+        padding: params.padding,
+        max_distance_abs: pass.cast.max_t,
+        layout_texels,
+        covered_texels: covered,
+        closest_texels: raster.closest,
+        fallback_texels: fallback_n,
+        filled_texels: filled,
+        padded_texels: padded,
+        texel_hit_rate: covered as f64 / layout_texels.max(1) as f64,
+        cast_seconds,
+        fill_seconds,
+        total_seconds: t0.elapsed().as_secs_f64(),
+    };
+    raster.finish(w, h, report)
+}
+
+/// Checks the inputs of [`synthesize_texture`]; returns the fitted model's UV channel.
+fn check_synthesis_inputs<'a>(fitted: &'a Mesh, target_texture: &RgbaImage, params: &TextureParams) -> Result<&'a UvChannel> {
     params.cast.validate()?;
     fitted.validate("fitted model")?;
     let Some(suv) = fitted.uv.as_ref() else {
@@ -503,203 +590,227 @@ pub fn synthesize_texture(
     if target_texture.width() == 0 || target_texture.height() == 0 {
         return Err(Error::input("target texture", "the image is empty (0 pixels)"));
     }
-    let (w, h) = (params.width as usize, params.height as usize);
-    let normals = fitted.vertex_normals();
-    let cast = Cast::new(&params.cast, target.diagonal);
-    let max_t = cast.max_t;
-    let sampler = Sampler::new(target_texture, params.island_aware_sampling.then_some(target.uv));
-    let fallback = source_texture.filter(|t| params.fallback_to_source && t.width() > 0 && t.height() > 0).map(|t| Sampler::new(t, None));
+    Ok(suv)
+}
 
-    // Bin source UV triangles into bands of rows, in triangle order.
-    let n_bands = h.div_ceil(BAND);
-    let mut bands: Vec<Vec<u32>> = vec![Vec::new(); n_bands];
-    let pix: Vec<[DVec2; 3]> = suv.triangles.iter().map(|t| t.map(|i| uv_to_pixel(suv.coords[i as usize], w, h))).collect();
-    for (f, p) in pix.iter().enumerate() {
-        let lo = p[0].y.min(p[1].y).min(p[2].y);
-        let hi = p[0].y.max(p[1].y).max(p[2].y);
-        if !(lo.is_finite() && hi.is_finite()) {
-            continue;
+/// What the cast pass of [`synthesize_texture`] reads: the fitted surface, the target, the
+/// samplers and the source UV triangles in pixel space (`w × h`).
+struct CastPass<'a> {
+    fitted: &'a Mesh,
+    normals: Vec<DVec3>,
+    target: &'a TextureTarget<'a>,
+    cast: Cast,
+    sampler: Sampler<'a>,
+    fallback: Option<Sampler<'a>>,
+    pix: Vec<[DVec2; 3]>,
+    w: usize,
+    h: usize,
+}
+
+/// One texel to colour: its index in the band, its pixel, the fitted surface normal there and
+/// its line's slot in the band's casts (`None`: no normal, no cast).
+type Texel = (usize, usize, usize, DVec3, Option<usize>);
+
+/// One band's share of the [`Raster`] (see there), and its closest-point fallback count.
+struct BandOut {
+    rgba: Vec<u8>,
+    state: Vec<TexelState>,
+    conf: Vec<u8>,
+    owner: Vec<u32>,
+    closest: u64,
+}
+
+impl CastPass<'_> {
+    /// The source UV triangles of each band of [`BAND`] rows, in triangle order.
+    fn bands(&self) -> Vec<Vec<u32>> {
+        let mut bands: Vec<Vec<u32>> = vec![Vec::new(); self.h.div_ceil(BAND)];
+        for (f, p) in self.pix.iter().enumerate() {
+            let lo = p[0].y.min(p[1].y).min(p[2].y);
+            let hi = p[0].y.max(p[1].y).max(p[2].y);
+            if !(lo.is_finite() && hi.is_finite()) {
+                continue;
+            }
+            let y0 = (lo - 0.5).ceil().max(0.0);
+            let y1 = (hi - 0.5).floor().min(self.h as f64 - 1.0);
+            if !(y0 <= y1) {
+                continue;
+            }
+            for band in &mut bands[y0 as usize / BAND..=y1 as usize / BAND] {
+                band.push(f as u32);
+            }
         }
-        let y0 = (lo - 0.5).ceil().max(0.0);
-        let y1 = (hi - 0.5).floor().min(h as f64 - 1.0);
-        if !(y0 <= y1) {
-            continue;
-        }
-        for band in &mut bands[y0 as usize / BAND..=y1 as usize / BAND] {
-            band.push(f as u32);
-        }
+        bands
     }
 
-    // Rasterise, cast and sample, band by band.
-    struct BandOut {
-        rgba: Vec<u8>,
-        state: Vec<TexelState>,
-        conf: Vec<u8>,
-        owner: Vec<u32>,
-        closest: u64,
+    /// Band `b` (triangles `tris`): rasterised, its lines cast together (interleaved), sampled.
+    fn band(&self, b: usize, tris: &[u32]) -> BandOut {
+        let y_lo = b * BAND;
+        let y_hi = (y_lo + BAND).min(self.h);
+        let n = (y_hi - y_lo) * self.w;
+        let mut o = BandOut { rgba: vec![0; 4 * n], state: vec![TexelState::Empty; n], conf: vec![0; n], owner: vec![u32::MAX; n], closest: 0 };
+        let (texels, ps, ns) = self.rasterise(tris, y_lo, y_hi, &mut o.owner);
+        let hits = self.target.cast_many(&ps, &ns, &self.cast);
+        for (i, x, y, nrm, cast_slot) in texels {
+            let hit = cast_slot.and_then(|k| hits.get(k).copied().flatten());
+            if let Some(c) = self.colour(hit.as_ref(), nrm, x, y, i, &mut o) {
+                let px = &mut o.rgba[4 * i..4 * i + 4];
+                for k in 0..3 {
+                    px[k] = c[k].round().clamp(0.0, 255.0) as u8;
+                }
+                px[3] = 255;
+            }
+        }
+        o
     }
-    let outs: Vec<BandOut> = bands
-        .par_iter()
-        .enumerate()
-        .map(|(b, tris)| {
-            let y_lo = b * BAND;
-            let y_hi = (y_lo + BAND).min(h);
-            let n = (y_hi - y_lo) * w;
-            let mut o = BandOut { rgba: vec![0; 4 * n], state: vec![TexelState::Empty; n], conf: vec![0; n], owner: vec![u32::MAX; n], closest: 0 };
-            // Rasterise: each texel's surface point and normal (first owner wins); texels with a
-            // normal get a line cast, numbered in `ps` / `ns`.
-            let mut texels: Vec<(usize, usize, usize, DVec3, Option<usize>)> = Vec::new();
-            let (mut ps, mut ns) = (Vec::new(), Vec::new());
-            for &f in tris {
-                let [ia, ib, ic] = fitted.triangles[f as usize].map(|i| i as usize);
-                let (pa, pb, pc) = (fitted.positions[ia], fitted.positions[ib], fitted.positions[ic]);
-                let (na, nb, nc) = (normals[ia], normals[ib], normals[ic]);
-                for_each_texel(pix[f as usize], w, y_lo, y_hi, |x, y, bw| {
-                    let i = (y - y_lo) * w + x;
-                    if o.owner[i] != u32::MAX {
-                        return;
-                    }
-                    o.owner[i] = f;
-                    let nrm = (bw.x * na + bw.y * nb + bw.z * nc).normalize_or_zero();
-                    let cast_slot = (nrm != DVec3::ZERO).then(|| {
-                        ps.push(bw.x * pa + bw.y * pb + bw.z * pc);
-                        ns.push(nrm);
-                        ps.len() - 1
-                    });
-                    texels.push((i, x, y, nrm, cast_slot));
+
+    /// Each texel's surface point and normal in rows `y_lo..y_hi` (first owner wins, written to
+    /// `owner`); texels with a normal get a line, numbered in the returned points and normals.
+    fn rasterise(&self, tris: &[u32], y_lo: usize, y_hi: usize, owner: &mut [u32]) -> (Vec<Texel>, Vec<DVec3>, Vec<DVec3>) {
+        let (fitted, normals, w) = (self.fitted, &self.normals, self.w);
+        let mut texels: Vec<Texel> = Vec::new();
+        let (mut ps, mut ns) = (Vec::new(), Vec::new());
+        for &f in tris {
+            let [ia, ib, ic] = fitted.triangles[f as usize].map(|i| i as usize);
+            let (pa, pb, pc) = (fitted.positions[ia], fitted.positions[ib], fitted.positions[ic]);
+            let (na, nb, nc) = (normals[ia], normals[ib], normals[ic]);
+            for_each_texel(self.pix[f as usize], w, y_lo, y_hi, |x, y, bw| {
+                let i = (y - y_lo) * w + x;
+                if owner[i] != u32::MAX {
+                    return;
+                }
+                owner[i] = f;
+                let nrm = (bw.x * na + bw.y * nb + bw.z * nc).normalize_or_zero();
+                let cast_slot = (nrm != DVec3::ZERO).then(|| {
+                    ps.push(bw.x * pa + bw.y * pb + bw.z * pc);
+                    ns.push(nrm);
+                    ps.len() - 1
                 });
-            }
-            // Cast (the band's lines together, interleaved), then sample.
-            let hits = target.cast_many(&ps, &ns, &cast);
-            for (i, x, y, nrm, cast_slot) in texels {
-                {
-                    let hit = cast_slot.and_then(|k| hits.get(k).copied().flatten());
-                    let colour = match &hit {
-                        Some((hit, by_closest)) => {
-                            let c = if *by_closest {
-                                // Fallback: half confidence at most, falling with the distance.
-                                0.5 * (1.0 - hit.t / cast.closest_abs.unwrap_or(f64::INFINITY)).clamp(0.0, 1.0)
-                            } else {
-                                target.agreement(hit, nrm).clamp(0.0, 1.0) * (1.0 - hit.t.abs() / max_t).clamp(0.0, 1.0)
-                            };
-                            o.conf[i] = 1 + (254.0 * c.clamp(0.0, 1.0)).round() as u8;
-                            if *by_closest {
-                                o.closest += 1;
-                            }
-                            o.state[i] = TexelState::Covered;
-                            Some(sampler.sample(target.hit_uv(hit)))
-                        }
-                        None => match &fallback {
-                            Some(s) => {
-                                o.state[i] = TexelState::Fallback;
-                                let uv = DVec2::new((x as f64 + 0.5) / w as f64, 1.0 - (y as f64 + 0.5) / h as f64);
-                                Some(s.sample(uv))
-                            }
-                            None => {
-                                o.state[i] = TexelState::Filled;
-                                None
-                            }
-                        },
-                    };
-                    if let Some(c) = colour {
-                        let px = &mut o.rgba[4 * i..4 * i + 4];
-                        for k in 0..3 {
-                            px[k] = c[k].round().clamp(0.0, 255.0) as u8;
-                        }
-                        px[3] = 255;
-                    }
-                }
-            }
-            o
-        })
-        .collect();
-    let mut rgba = Vec::with_capacity(4 * w * h);
-    let mut states = Vec::with_capacity(w * h);
-    let mut conf = Vec::with_capacity(w * h);
-    let mut owner = Vec::with_capacity(w * h);
-    let mut closest_texels = 0;
-    for o in outs {
-        closest_texels += o.closest;
-        rgba.extend_from_slice(&o.rgba);
-        states.extend_from_slice(&o.state);
-        conf.extend_from_slice(&o.conf);
-        owner.extend_from_slice(&o.owner);
-    }
-    let cast_seconds = t0.elapsed().as_secs_f64();
-
-    // Fill: uncovered layout texels from the nearest coloured one, then padding.
-    let t_fill = Instant::now();
-    let coloured: Vec<bool> = states.iter().map(|s| matches!(s, TexelState::Covered | TexelState::Fallback)).collect();
-    let filled = states.iter().filter(|&&s| s == TexelState::Filled).count();
-    if filled > 0 {
-        if coloured.iter().any(|&c| c) {
-            let near = nearest_seed(&coloured, w, h);
-            let src = rgba.clone();
-            rgba.par_chunks_mut(4).zip(states.par_iter()).zip(near.par_iter()).for_each(|((px, s), &(j, _))| {
-                if *s == TexelState::Filled && j != u32::MAX {
-                    px.copy_from_slice(&src[4 * j as usize..4 * j as usize + 4]);
-                }
+                texels.push((i, x, y, nrm, cast_slot));
             });
+        }
+        (texels, ps, ns)
+    }
+
+    /// Texel `i` (pixel `x, y`, normal `nrm`) of a band: its state and confidence in `o`, and
+    /// its colour (the scan's at the hit; else the source's own texture; else none yet).
+    fn colour(&self, hit: Option<&TargetHit>, nrm: DVec3, x: usize, y: usize, i: usize, o: &mut BandOut) -> Option<[f64; 4]> {
+        let Some(hit) = hit else {
+            let Some(s) = &self.fallback else {
+                o.state[i] = TexelState::Filled;
+                return None;
+            };
+            o.state[i] = TexelState::Fallback;
+            return Some(s.sample(DVec2::new((x as f64 + 0.5) / self.w as f64, 1.0 - (y as f64 + 0.5) / self.h as f64)));
+        };
+        let c = match hit.found {
+            // Fallback: half confidence at most, falling with the distance.
+            Found::Closest { distance } => 0.5 * (1.0 - distance / self.cast.closest_abs.unwrap_or(f64::INFINITY)).clamp(0.0, 1.0),
+            Found::Line { t } => self.target.agreement(hit, nrm).clamp(0.0, 1.0) * (1.0 - t.abs() / self.cast.max_t).clamp(0.0, 1.0),
+        };
+        o.conf[i] = 1 + (254.0 * c.clamp(0.0, 1.0)).round() as u8;
+        if hit.is_closest() {
+            o.closest += 1;
+        }
+        o.state[i] = TexelState::Covered;
+        Some(self.sampler.sample(self.target.hit_uv(hit)))
+    }
+}
+
+/// The synthesized texture while it is made: RGBA8, texel states, confidence and owning source
+/// triangle per texel (row-major from the top row), and the closest-point fallback count.
+struct Raster {
+    rgba: Vec<u8>,
+    states: Vec<TexelState>,
+    conf: Vec<u8>,
+    owner: Vec<u32>,
+    closest: u64,
+}
+
+impl Raster {
+    /// The bands, top to bottom, as one raster of `texels` texels.
+    fn join(outs: Vec<BandOut>, texels: usize) -> Raster {
+        let mut r = Raster {
+            rgba: Vec::with_capacity(4 * texels),
+            states: Vec::with_capacity(texels),
+            conf: Vec::with_capacity(texels),
+            owner: Vec::with_capacity(texels),
+            closest: 0,
+        };
+        for o in outs {
+            r.closest += o.closest;
+            r.rgba.extend_from_slice(&o.rgba);
+            r.states.extend_from_slice(&o.state);
+            r.conf.extend_from_slice(&o.conf);
+            r.owner.extend_from_slice(&o.owner);
+        }
+        r
+    }
+
+    /// Fill: layout texels without a colour ([`TexelState::Filled`]) take the nearest coloured
+    /// texel's (neutral grey when nothing is coloured). Returns how many there are.
+    fn fill_uncovered(&mut self, w: usize, h: usize) -> u64 {
+        let filled = self.states.iter().filter(|&&s| s == TexelState::Filled).count() as u64;
+        if filled == 0 {
+            return 0;
+        }
+        let coloured: Vec<bool> = self.states.iter().map(|s| matches!(s, TexelState::Covered | TexelState::Fallback)).collect();
+        if coloured.iter().any(|&c| c) {
+            self.copy_from_nearest(&coloured, w, h, |s, _| (s == TexelState::Filled).then_some(TexelState::Filled));
         } else {
             // Nothing covered at all: neutral grey.
-            rgba.par_chunks_mut(4).zip(states.par_iter()).for_each(|(px, s)| {
+            self.rgba.par_chunks_mut(4).zip(self.states.par_iter()).for_each(|(px, s)| {
                 if *s == TexelState::Filled {
                     px.copy_from_slice(&[128, 128, 128, 255]);
                 }
             });
         }
+        filled
     }
-    let mut padded = 0u64;
-    if params.padding > 0 {
-        let layout: Vec<bool> = states.iter().map(|&s| s != TexelState::Empty).collect();
-        if layout.iter().any(|&c| c) {
-            let near = nearest_seed(&layout, w, h);
-            let lim = params.padding as u64 * params.padding as u64;
-            let src = rgba.clone();
-            padded = rgba
-                .par_chunks_mut(4)
-                .zip(states.par_iter_mut())
-                .zip(near.par_iter())
-                .map(|((px, s), &(j, d2))| {
-                    if *s == TexelState::Empty && j != u32::MAX && d2 <= lim {
-                        px.copy_from_slice(&src[4 * j as usize..4 * j as usize + 4]);
-                        *s = TexelState::Padding;
-                        1u64
-                    } else {
-                        0
-                    }
-                })
-                .sum();
-        }
-    }
-    let fill_seconds = t_fill.elapsed().as_secs_f64();
 
-    let count = |st: TexelState| states.iter().filter(|&&s| s == st).count() as u64;
-    let covered = count(TexelState::Covered);
-    let fallback_n = count(TexelState::Fallback);
-    let layout_texels = covered + fallback_n + filled as u64;
-    let image = RgbaImage::from_raw(w as u32, h as u32, rgba).ok_or_else(|| Error::numerical("texture", "image buffer size mismatch"))?;
-    let mut cov = RgbaImage::new(w as u32, h as u32);
-    for (px, &c) in cov.pixels_mut().zip(&conf) {
-        *px = Rgba([c, c, c, 255]);
+    /// Padding: texels outside the layout within `padding` pixels of it take the nearest layout
+    /// texel's colour ([`TexelState::Padding`]). Returns how many.
+    fn pad(&mut self, padding: u32, w: usize, h: usize) -> u64 {
+        if padding == 0 {
+            return 0;
+        }
+        let layout: Vec<bool> = self.states.iter().map(|&s| s != TexelState::Empty).collect();
+        if !layout.iter().any(|&c| c) {
+            return 0;
+        }
+        let lim = padding as u64 * padding as u64;
+        self.copy_from_nearest(&layout, w, h, |s, d2| (s == TexelState::Empty && d2 <= lim).then_some(TexelState::Padding))
     }
-    let report = TextureReport {
-        width: params.width,
-        height: params.height,
-        padding: params.padding,
-        max_distance_abs: max_t,
-        layout_texels,
-        covered_texels: covered,
-        closest_texels,
-        fallback_texels: fallback_n,
-        filled_texels: filled as u64,
-        padded_texels: padded,
-        texel_hit_rate: covered as f64 / layout_texels.max(1) as f64,
-        cast_seconds,
-        fill_seconds,
-        total_seconds: t0.elapsed().as_secs_f64(),
-    };
-    Ok(SynthesizedTexture { image, coverage: cov, states, owner, report })
+
+    /// The step shared by the fill and the padding: every texel for which `take(state, squared
+    /// distance to its nearest seed)` gives a new state gets that state and the colour of its
+    /// nearest seed texel (as it was before this pass). Returns how many.
+    fn copy_from_nearest(&mut self, seeds: &[bool], w: usize, h: usize, take: impl Fn(TexelState, u64) -> Option<TexelState> + Sync) -> u64 {
+        let near = nearest_seed(seeds, w, h);
+        let src = self.rgba.clone();
+        self.rgba
+            .par_chunks_mut(4)
+            .zip(self.states.par_iter_mut())
+            .zip(near.par_iter())
+            .map(|((px, s), &(j, d2))| match take(*s, d2) {
+                Some(new) if j != u32::MAX => {
+                    px.copy_from_slice(&src[4 * j as usize..4 * j as usize + 4]);
+                    *s = new;
+                    1u64
+                }
+                _ => 0,
+            })
+            .sum()
+    }
+
+    /// The finished texture, its coverage image and `report`.
+    fn finish(self, w: usize, h: usize, report: TextureReport) -> Result<SynthesizedTexture> {
+        let image = RgbaImage::from_raw(w as u32, h as u32, self.rgba).ok_or_else(|| Error::numerical("texture", "image buffer size mismatch"))?;
+        let mut coverage = RgbaImage::new(w as u32, h as u32);
+        for (px, &c) in coverage.pixels_mut().zip(&self.conf) {
+            *px = Rgba([c, c, c, 255]);
+        }
+        Ok(SynthesizedTexture { image, coverage, states: self.states, owner: self.owner, report })
+    }
 }
 
 /// Exact Euclidean nearest seed of every texel of a `w × h` grid (Felzenszwalb–Huttenlocher

@@ -27,7 +27,7 @@
 //! issues full-width vector square roots (AVX-512 or AVX2, picked at run time, with a portable
 //! fallback). Each lane performs exactly the operations of [`Tps::apply`] in the same order
 //! (no fused multiply-adds), so the result is bit-identical to the scalar path on every
-//! machine and thread count. [`Tps::warp_f32`] evaluates the kernel sum in `f32`, relative to
+//! machine and thread count. `Tps::warp_f32` (cargo feature `bench-api`: benchmarks only) evaluates the kernel sum in `f32`, relative to
 //! the centroid of the control points (about twice the vector width and a cheaper square
 //! root); its deviation from the `f64` path stays below 1e-5 of the extent of the data in the
 //! benchmarks (8.8e-4 mm on a 230 mm head at K = 1000, `bench/RESULTS.md`; the unit test bounds
@@ -40,6 +40,10 @@ use glam::{DMat3, DVec3};
 use nalgebra::Matrix3;
 use rayon::prelude::*;
 
+use crate::cpu::{Isa, isa};
+
+#[cfg(any(test, feature = "bench-api"))]
+mod f32_warp;
 use crate::{Error, Result};
 
 /// A fitted thin-plate spline warp.
@@ -57,30 +61,18 @@ pub struct Tps {
 
 /// Points evaluated together by the vector loops of [`Tps::warp`] (two AVX-512 `f64` vectors).
 pub const LANES: usize = 16;
-/// Points per lane block of [`Tps::warp_f32`] (two AVX-512 `f32` vectors).
-const LANES32: usize = 32;
 
-/// Centers (`c*`) and weights (`w*`) by coordinate; `f32` copies relative to `origin`.
+/// Centers (`c*`) and weights (`w*`) by coordinate.
 #[derive(Debug, Clone, Default)]
 struct Soa {
     c: [Vec<f64>; 3],
     w: [Vec<f64>; 3],
-    origin: DVec3,
-    c32: [Vec<f32>; 3],
-    w32: [Vec<f32>; 3],
 }
 
 impl Soa {
     fn new(centers: &[DVec3], weights: &[DVec3]) -> Soa {
-        let origin = centers.iter().copied().sum::<DVec3>() / centers.len().max(1) as f64;
         let by = |v: &[DVec3], k: usize| v.iter().map(|p| p[k]).collect::<Vec<f64>>();
-        Soa {
-            c: [by(centers, 0), by(centers, 1), by(centers, 2)],
-            w: [by(weights, 0), by(weights, 1), by(weights, 2)],
-            origin,
-            c32: [0, 1, 2].map(|k| centers.iter().map(|p| (p[k] - origin[k]) as f32).collect()),
-            w32: [0, 1, 2].map(|k| weights.iter().map(|w| w[k] as f32).collect()),
-        }
+        Soa { c: [by(centers, 0), by(centers, 1), by(centers, 2)], w: [by(weights, 0), by(weights, 1), by(weights, 2)] }
     }
 }
 
@@ -106,52 +98,10 @@ fn block_f64(soa: &Soa, p: &[[f64; LANES]; 3], acc: &mut [[f64; LANES]; 3]) {
     }
 }
 
-/// [`block_f64`] in `f32` (coordinates relative to the centers' centroid).
-#[inline(always)]
-fn block_f32(soa: &Soa, p: &[[f32; LANES32]; 3], acc: &mut [[f32; LANES32]; 3]) {
-    let [cx, cy, cz] = &soa.c32;
-    let [wx, wy, wz] = &soa.w32;
-    let n = cx.len().min(cy.len()).min(cz.len()).min(wx.len()).min(wy.len()).min(wz.len());
-    let [ax, ay, az] = acc;
-    for i in 0..n {
-        let (cx, cy, cz, wx, wy, wz) = (cx[i], cy[i], cz[i], wx[i], wy[i], wz[i]);
-        for l in 0..LANES32 {
-            let dx = p[0][l] - cx;
-            let dy = p[1][l] - cy;
-            let dz = p[2][l] - cz;
-            let r = (dx * dx + dy * dy + dz * dz).sqrt();
-            ax[l] += wx * r;
-            ay[l] += wy * r;
-            az[l] += wz * r;
-        }
-    }
-}
-
-/// Instruction sets the block loops are compiled for (picked once per call at run time).
-#[derive(Clone, Copy, PartialEq, Eq)]
-enum Isa {
-    Avx512,
-    Avx2,
-    Portable,
-}
-
-fn isa() -> Isa {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return Isa::Avx512;
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            return Isa::Avx2;
-        }
-    }
-    Isa::Portable
-}
-
 #[cfg(target_arch = "x86_64")]
 mod simd {
     use super::*;
-    // SAFETY (all four): callers check the features with `is_x86_feature_detected!` first.
+    // SAFETY (both): callers check the features with `is_x86_feature_detected!` first.
     #[target_feature(enable = "avx512f")]
     pub unsafe fn f64_avx512(soa: &Soa, p: &[[f64; LANES]; 3], acc: &mut [[f64; LANES]; 3]) {
         block_f64(soa, p, acc)
@@ -159,14 +109,6 @@ mod simd {
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn f64_avx2(soa: &Soa, p: &[[f64; LANES]; 3], acc: &mut [[f64; LANES]; 3]) {
         block_f64(soa, p, acc)
-    }
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn f32_avx512(soa: &Soa, p: &[[f32; LANES32]; 3], acc: &mut [[f32; LANES32]; 3]) {
-        block_f32(soa, p, acc)
-    }
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn f32_avx2(soa: &Soa, p: &[[f32; LANES32]; 3], acc: &mut [[f32; LANES32]; 3]) {
-        block_f32(soa, p, acc)
     }
 }
 
@@ -178,17 +120,6 @@ fn run_block_f64(isa: Isa, soa: &Soa, p: &[[f64; LANES]; 3], acc: &mut [[f64; LA
         #[cfg(target_arch = "x86_64")]
         Isa::Avx2 => unsafe { simd::f64_avx2(soa, p, acc) },
         _ => block_f64(soa, p, acc),
-    }
-}
-
-fn run_block_f32(isa: Isa, soa: &Soa, p: &[[f32; LANES32]; 3], acc: &mut [[f32; LANES32]; 3]) {
-    match isa {
-        // SAFETY: `isa()` detected the features.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { simd::f32_avx512(soa, p, acc) },
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { simd::f32_avx2(soa, p, acc) },
-        _ => block_f32(soa, p, acc),
     }
 }
 
@@ -293,29 +224,6 @@ impl Tps {
                 *w = *q + DVec3::new(acc[0][l], acc[1][l], acc[2][l]);
             }
         });
-    }
-
-    /// Warps every point with the kernel sum in `f32` (affine part in `f64`): faster, not
-    /// bit-identical to [`Tps::warp`]; see the module docs for its precision. Not used by
-    /// registration.
-    pub fn warp_f32(&self, points: &[DVec3]) -> Vec<DVec3> {
-        let isa = isa();
-        let o = self.soa.origin;
-        let mut out = vec![DVec3::ZERO; points.len()];
-        out.par_chunks_mut(LANES32).zip(points.par_chunks(LANES32)).with_min_len(2).for_each(|(out, v)| {
-            let mut p = [[0.0f32; LANES32]; 3];
-            let mut acc = [[0.0f32; LANES32]; 3];
-            for (l, q) in v.iter().enumerate() {
-                for k in 0..3 {
-                    p[k][l] = (q[k] - o[k]) as f32;
-                }
-            }
-            run_block_f32(isa, &self.soa, &p, &mut acc);
-            for (l, (q, w)) in v.iter().zip(out.iter_mut()).enumerate() {
-                *w = *q + self.offset + self.linear * *q + DVec3::new(acc[0][l] as f64, acc[1][l] as f64, acc[2][l] as f64);
-            }
-        });
-        out
     }
 
     /// Jacobian ∂v'/∂v of the warp at `v` (identity + Σ Wᵢ (v − pᵢ)ᵀ / ‖v − pᵢ‖ + Aᵀ).

@@ -1,5 +1,6 @@
 //! Animation files: region sets, marker sets, marker trajectories (CSV), folders of OBJ frames,
-//! texture bytes for GLB output.
+//! texture bytes for GLB output. The types and their file-level checks belong to
+//! [`crate::animation`]; this module only reads and writes them.
 //!
 //! Formats:
 //! - regions: `{"regions": [{"name": "forehead", "boundary": [v, …], "interior": [v, …]}, …]}`;
@@ -10,60 +11,19 @@
 //! - trajectories: CSV `frame,marker,x,y,z`, one line per marker per frame, an optional header
 //!   line; frames are integers, contiguous, each with every marker exactly once.
 
-use std::collections::{BTreeMap, HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use glam::DVec3;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use serde_json::Value;
 
 use super::{Limits, display, read_json_value, read_limited};
+#[cfg(doc)]
+use crate::animation::check_markers;
+use crate::animation::{Marker, MarkerTrajectories, RegionFile, RegionSpec, check_marker_list, check_region_file};
 use crate::mesh::{Mesh, TextureRef};
 use crate::{Error, Result};
-
-/// One region as written in a region file.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RegionSpec {
-    /// Region name (unique in the file).
-    pub name: String,
-    /// Ordered boundary loop: consecutive vertices (and the last and the first) share a mesh edge.
-    pub boundary: Vec<u32>,
-    /// Interior vertices; `None`: every vertex the loop encloses.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub interior: Option<Vec<u32>>,
-}
-
-/// A region file.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RegionFile {
-    /// Free-form description (how the set was made).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub description: Option<String>,
-    /// The regions.
-    pub regions: Vec<RegionSpec>,
-}
-
-/// A marker: a named vertex of the source face.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Marker {
-    /// Name (unique), as used in trajectory CSV files.
-    pub name: String,
-    /// Vertex id (0-based) on the rest mesh.
-    pub vertex: u32,
-}
-
-/// Marker trajectories read from CSV.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct MarkerTrajectories {
-    /// Frame numbers as in the file (contiguous, increasing).
-    pub frames: Vec<i64>,
-    /// Marker names, in order of first appearance.
-    pub markers: Vec<String>,
-    /// `positions[frame][marker]`.
-    pub positions: Vec<Vec<DVec3>>,
-}
 
 /// Reads a region file. Syntax, types, an empty list, empty or duplicate names and loops shorter
 /// than 3 are checked here; everything about the mesh (edges, enclosure, overlaps) by
@@ -83,35 +43,14 @@ pub fn read_regions(path: impl AsRef<Path>) -> Result<RegionFile> {
     Ok(file)
 }
 
-/// File-level checks of a region set (no mesh needed).
-pub fn check_region_file(file: &RegionFile, what: &str) -> Result<()> {
-    let err = |m: String| Error::InvalidRegions { what: what.to_string(), message: m };
-    if file.regions.is_empty() {
-        return Err(err("the file has no regions".into()));
-    }
-    let mut names = HashSet::new();
-    for (i, r) in file.regions.iter().enumerate() {
-        if r.name.trim().is_empty() {
-            return Err(err(format!("regions[{i}] has an empty name")));
-        }
-        if !names.insert(r.name.as_str()) {
-            return Err(err(format!("two regions are named {:?}", r.name)));
-        }
-        if r.boundary.len() < 3 {
-            return Err(err(format!("region {:?}: the boundary loop has {} vertices, at least 3 are needed", r.name, r.boundary.len())));
-        }
-    }
-    Ok(())
-}
-
 /// Writes a region file (pretty JSON, atomically).
 pub fn write_regions(path: impl AsRef<Path>, file: &RegionFile) -> Result<()> {
     super::write_json(path, file)
 }
 
-/// Reads a marker set: `{"markers": [{"name", "vertex"}, …]}` (or `"landmarks"`). Checks an
-/// empty list and duplicate names or vertices; the vertex range is checked against the mesh by
-/// [`check_markers`].
+/// Reads a marker set: `{"markers": [{"name", "vertex"}, …]}` (or `"landmarks"`), checked by
+/// [`check_marker_list`] (an empty list, duplicate names or vertices); the vertex range is
+/// checked against the mesh by [`check_markers`].
 pub fn read_markers(path: impl AsRef<Path>) -> Result<Vec<Marker>> {
     let path = path.as_ref();
     let v = read_json_value(path)?;
@@ -125,29 +64,8 @@ pub fn read_markers(path: impl AsRef<Path>) -> Result<Vec<Marker>> {
         let mk: Marker = serde_json::from_value(m.clone()).map_err(|e| Error::parse(path, Some(format!("markers[{i}]")), e.to_string()))?;
         out.push(mk);
     }
-    if out.is_empty() {
-        return Err(Error::input(display(path), "the marker list is empty"));
-    }
-    let mut names = HashSet::new();
-    let mut verts = HashSet::new();
-    for m in &out {
-        if !names.insert(m.name.as_str()) {
-            return Err(Error::input(display(path), format!("two markers are named {:?}", m.name)));
-        }
-        if !verts.insert(m.vertex) {
-            return Err(Error::input(display(path), format!("two markers sit on vertex {}", m.vertex)));
-        }
-    }
+    check_marker_list(&out, &display(path))?;
     Ok(out)
-}
-
-/// Markers must name vertices of `mesh` ("markers outside the mesh" otherwise).
-pub fn check_markers(markers: &[Marker], mesh: &Mesh, what: &str) -> Result<()> {
-    let n = mesh.positions.len();
-    if let Some(m) = markers.iter().find(|m| m.vertex as usize >= n) {
-        return Err(Error::input(what, format!("marker {:?} is on vertex {}, outside the mesh ({n} vertices)", m.name, m.vertex)));
-    }
-    Ok(())
 }
 
 /// Writes a marker set (pretty JSON, atomically).

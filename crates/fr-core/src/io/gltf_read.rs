@@ -17,19 +17,9 @@ use json::validation::Checked;
 use serde_json::Value;
 
 use super::{Limits, check_limit, display, read_limited};
+use crate::animation::MorphAnimation;
 use crate::mesh::{Mesh, TextureRef, UvChannel};
 use crate::{Error, Result};
-
-/// A morph-target animation: weights over time.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct MorphAnimation {
-    /// Animation name (`animation_<i>` when the file gives none).
-    pub name: String,
-    /// Key times in seconds, strictly increasing.
-    pub times: Vec<f64>,
-    /// Weights per key time, one per morph target: `weights[frame][target]`.
-    pub weights: Vec<Vec<f64>>,
-}
 
 /// The morph targets of a glTF file, on the welded position vertices [`super::read_mesh`] gives.
 #[derive(Debug, Clone, PartialEq, Default)]

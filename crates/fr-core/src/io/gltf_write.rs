@@ -11,8 +11,8 @@ use json::validation::{Checked, USize64};
 use json::{Index, Root};
 use serde_json::{Value, json};
 
-use super::gltf_read::MorphAnimation;
 use super::{display, write_atomic};
+use crate::animation::MorphAnimation;
 use crate::mesh::Mesh;
 use crate::{Error, Result};
 

@@ -7,8 +7,8 @@
 //! | regions, markers, trajectories, OBJ frames | [`read_regions`], [`read_markers`], [`read_marker_csv`], [`read_obj_frames`] | [`write_regions`], [`write_markers`], [`write_marker_csv`] |
 //! | landmarks | [`read_source_landmarks`], [`read_target_landmarks`] | [`write_source_landmarks`], [`write_target_landmarks`] |
 //! | textures | [`load_texture`] | [`save_png`] |
-//! | reports, parameters | [`read_json`], [`read_register_params`] | [`write_json`] |
-//! | anything | | [`write_atomic`] |
+//! | reports, parameters | [`read_json`], [`read_params`] | [`write_json`] |
+//! | anything | | [`write_atomic`] (never over an input: [`same_file`]) |
 //!
 //! Principles:
 //! - **No panics on any input.** Every count a file announces is checked against [`Limits`]
@@ -46,11 +46,10 @@ mod ply;
 #[cfg(test)]
 mod tests;
 
-pub use animation::{
-    Marker, MarkerTrajectories, RegionFile, RegionSpec, check_markers, check_region_file, read_marker_csv, read_markers, read_obj_frames, read_regions,
-    read_texture_png, write_marker_csv, write_markers, write_regions,
-};
-pub use gltf_read::{MorphAnimation, MorphSet, read_glb_morph_targets, read_glb_morph_targets_default, read_shape_basis};
+pub use animation::{read_marker_csv, read_markers, read_obj_frames, read_regions, read_texture_png, write_marker_csv, write_markers, write_regions};
+// The animation stage's types and checks, where they were before they moved to their stage.
+pub use crate::animation::{Marker, MarkerTrajectories, MorphAnimation, RegionFile, RegionSpec, check_markers, check_region_file};
+pub use gltf_read::{MorphSet, read_glb_morph_targets, read_glb_morph_targets_default, read_shape_basis};
 pub use gltf_write::{GlbOptions, write_glb};
 pub use landmarks::{read_source_landmarks, read_target_landmarks, write_source_landmarks, write_target_landmarks};
 pub use obj::{ObjMaterial, write_mtl, write_obj};
@@ -180,13 +179,24 @@ pub fn read_json<T: DeserializeOwned>(path: impl AsRef<Path>) -> Result<T> {
     serde_json::from_slice(&bytes).map_err(|e| json_error(path, &e))
 }
 
-/// Reads registration parameters (a partial JSON object: missing fields keep their defaults)
-/// and checks them with [`crate::pipeline::RegisterParams::check`], naming the file in errors.
-pub fn read_register_params(path: impl AsRef<Path>) -> Result<crate::pipeline::RegisterParams> {
+/// Reads a parameter file into any deserialisable type (for a parameter struct with serde
+/// defaults, a partial JSON object: missing fields keep their defaults) and checks it with
+/// `check(&params, file name)`, so that its errors name the file. The caller names the type
+/// and its check, e.g. `read_params(path, RegisterParams::check)`.
+pub fn read_params<T: DeserializeOwned>(path: impl AsRef<Path>, check: impl FnOnce(&T, &str) -> Result<()>) -> Result<T> {
     let path = path.as_ref();
-    let params: crate::pipeline::RegisterParams = read_json(path)?;
-    params.check(&display(path))?;
+    let params: T = read_json(path)?;
+    check(&params, &display(path))?;
     Ok(params)
+}
+
+/// True when both paths exist and name the same file (after resolving links and `..`): the
+/// "never write over an input" test.
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    match (fs::canonicalize(a), fs::canonicalize(b)) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    }
 }
 
 /// Writes any serialisable value as pretty-printed JSON (with a final newline), atomically.

@@ -208,7 +208,7 @@ fn run() -> Result<()> {
                 mesh = subdivide(&mesh);
             }
             let secs = t0.elapsed().as_secs_f64();
-            if same_path(&input, &output) {
+            if io::same_file(&input, &output) {
                 bail!("{}: refusing to write over the input", output.display());
             }
             io::write_obj(&output, &mesh, None)?;
@@ -259,13 +259,6 @@ fn cpu_seconds() -> Option<f64> {
     let f: Vec<&str> = rest.split_whitespace().collect();
     let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
     Some(ticks / 100.0)
-}
-
-fn same_path(a: &Path, b: &Path) -> bool {
-    match (a.canonicalize(), b.canonicalize()) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => false,
-    }
 }
 
 /// Midpoint subdivision: every edge gets its midpoint (shared by both triangles), every triangle
