@@ -4,7 +4,8 @@
 #     offscreen-render, UI and real-window tests; with them in place those tests must run
 #     (FR_REQUIRE_GPU_TESTS=1), never skip;
 #   - the Khronos glTF validator (npm), so the tests check every GLB fr writes;
-# then `cargo test --workspace`.
+# then `cargo clippy --workspace --all-targets -- -D warnings` (lints are errors) and
+# `cargo test --workspace`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -35,4 +36,8 @@ if command -v npm >/dev/null 2>&1; then
 else
   echo "test.sh: npm not found: GLB files will not be checked by the Khronos validator" >&2
 fi
+# Lints before tests: a lint fails the run in seconds once the tree is built. (Clippy checks
+# the dependencies in its own metadata-only mode, so it does not reuse the test build's
+# compiled dependencies; see the README for what it adds to a clean CI run.)
+cargo clippy --workspace --all-targets -- -D warnings
 cargo test --workspace

@@ -13,6 +13,9 @@ use clap::{Parser, Subcommand};
 
 mod animate;
 mod common;
+// One nested `if let` in the progress callback (clippy's `collapsible_if`): register.rs is being
+// rewritten for the output-folder module (issue 13); collapse it there and drop this allow.
+#[allow(clippy::collapsible_if)]
 mod register;
 mod texture;
 
@@ -177,7 +180,6 @@ fn error_report(e: &anyhow::Error, exit_code: u8, complete_outputs: Vec<String>)
 fn collapse_whitespace(s: &str) -> String {
     s.split_whitespace().collect::<Vec<_>>().join(" ")
 }
-
 
 fn demo(d: &DemoArgs, started: Instant) -> Result<()> {
     let a = |p: &str| -> Result<PathBuf> {

@@ -152,10 +152,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             for k in 0..3 {
                 let (a, b) = (t[k], t[(k + 1) % 3]);
                 let twin = topo.twin(a, b);
-                if twin.is_none_or(|g| label[g] != r) {
-                    if next.insert(a, b).is_some() {
-                        return Err(format!("region {name}: pinch vertex {a} left after cleaning").into());
-                    }
+                if twin.is_none_or(|g| label[g] != r) && next.insert(a, b).is_some() {
+                    return Err(format!("region {name}: pinch vertex {a} left after cleaning").into());
                 }
             }
         }
@@ -448,13 +446,12 @@ fn fans_at(v: u32, tris: &[usize], topo: &Topo, label: &[i32], r: i32) -> Vec<Ve
                 if a != v && b != v {
                     continue;
                 }
-                if let Some(g) = topo.twin(a, b) {
-                    if let Some(j) = mine.iter().position(|&x| x == g) {
-                        if !seen[j] {
-                            seen[j] = true;
-                            stack.push(j);
-                        }
-                    }
+                if let Some(g) = topo.twin(a, b)
+                    && let Some(j) = mine.iter().position(|&x| x == g)
+                    && !seen[j]
+                {
+                    seen[j] = true;
+                    stack.push(j);
                 }
             }
         }

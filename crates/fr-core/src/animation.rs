@@ -205,6 +205,23 @@ fn region_interior(topo: &Topology, spec: &RegionSpec, n: usize) -> std::result:
     if let Some(&v) = lp.iter().chain(spec.interior.iter().flatten()).find(|&&v| v as usize >= n) {
         return Err(format!("vertex {v} is out of range (the mesh has {n} vertices)"));
     }
+    let on_loop = loop_vertices(lp, n)?;
+    let loop_edges = loop_edges(topo, lp)?;
+    let sides = LoopSides::flood(topo, lp, &loop_edges);
+    if sides.left.iter().zip(&sides.right).any(|(&l, &r)| l && r) {
+        return Err(
+            "the boundary loop does not enclose its interior: the two sides of the loop are connected (does it cross itself or run into a mesh border?)".into(),
+        );
+    }
+    let (lv, rv) = (sides.vertices(topo, &sides.left, &on_loop), sides.vertices(topo, &sides.right, &on_loop));
+    match &spec.interior {
+        Some(given) => given_interior(given, &on_loop, &lv, &rv),
+        None => Ok(sides.enclosed(topo, &loop_edges, lv, rv)),
+    }
+}
+
+/// The loop's vertices as flags over `0..n`; an error when one appears twice.
+fn loop_vertices(lp: &[u32], n: usize) -> std::result::Result<Vec<bool>, String> {
     let mut on_loop = vec![false; n];
     for (i, &v) in lp.iter().enumerate() {
         if on_loop[v as usize] {
@@ -212,6 +229,11 @@ fn region_interior(topo: &Topology, spec: &RegionSpec, n: usize) -> std::result:
         }
         on_loop[v as usize] = true;
     }
+    Ok(on_loop)
+}
+
+/// The loop's edges `(lo, hi)`; an error when consecutive vertices share no mesh edge.
+fn loop_edges(topo: &Topology, lp: &[u32]) -> std::result::Result<std::collections::HashSet<(u32, u32)>, String> {
     let m = lp.len();
     let mut loop_edges = std::collections::HashSet::with_capacity(m);
     for i in 0..m {
@@ -224,51 +246,59 @@ fn region_interior(topo: &Topology, spec: &RegionSpec, n: usize) -> std::result:
         }
         loop_edges.insert((a.min(b), a.max(b)));
     }
-    // Triangles left (half-edge a→b) and right (b→a) of the directed loop, flood-filled
-    // without crossing loop edges.
-    let nt = topo.triangles.len();
-    let mut seeds_l = Vec::new();
-    let mut seeds_r = Vec::new();
-    for i in 0..m {
-        let (a, b) = (lp[i], lp[(i + 1) % m]);
-        if let Some(f) = topo.half(a, b) {
-            seeds_l.push(f);
+    Ok(loop_edges)
+}
+
+/// The triangles left (half-edge a→b) and right (b→a) of the directed loop, each side
+/// flood-filled from the loop without crossing loop edges.
+struct LoopSides {
+    left: Vec<bool>,
+    right: Vec<bool>,
+}
+
+impl LoopSides {
+    fn flood(topo: &Topology, lp: &[u32], loop_edges: &std::collections::HashSet<(u32, u32)>) -> LoopSides {
+        let m = lp.len();
+        let mut seeds_l = Vec::new();
+        let mut seeds_r = Vec::new();
+        for i in 0..m {
+            let (a, b) = (lp[i], lp[(i + 1) % m]);
+            if let Some(f) = topo.half(a, b) {
+                seeds_l.push(f);
+            }
+            if let Some(f) = topo.half(b, a) {
+                seeds_r.push(f);
+            }
         }
-        if let Some(f) = topo.half(b, a) {
-            seeds_r.push(f);
-        }
-    }
-    let flood = |seeds: &[u32]| -> Vec<bool> {
-        let mut seen = vec![false; nt];
-        let mut stack: Vec<u32> = seeds.to_vec();
-        for &s in seeds {
-            seen[s as usize] = true;
-        }
-        while let Some(f) = stack.pop() {
-            let t = topo.triangles[f as usize];
-            for k in 0..3 {
-                let (a, b) = (t[k], t[(k + 1) % 3]);
-                if loop_edges.contains(&(a.min(b), a.max(b))) {
-                    continue;
-                }
-                if let Some(g) = topo.half(b, a) {
-                    if !seen[g as usize] {
+        let flood = |seeds: &[u32]| -> Vec<bool> {
+            let mut seen = vec![false; topo.triangles.len()];
+            let mut stack: Vec<u32> = seeds.to_vec();
+            for &s in seeds {
+                seen[s as usize] = true;
+            }
+            while let Some(f) = stack.pop() {
+                let t = topo.triangles[f as usize];
+                for k in 0..3 {
+                    let (a, b) = (t[k], t[(k + 1) % 3]);
+                    if loop_edges.contains(&(a.min(b), a.max(b))) {
+                        continue;
+                    }
+                    if let Some(g) = topo.half(b, a)
+                        && !seen[g as usize]
+                    {
                         seen[g as usize] = true;
                         stack.push(g);
                     }
                 }
             }
-        }
-        seen
-    };
-    let left = flood(&seeds_l);
-    let right = flood(&seeds_r);
-    if (0..nt).any(|f| left[f] && right[f]) {
-        return Err(
-            "the boundary loop does not enclose its interior: the two sides of the loop are connected (does it cross itself or run into a mesh border?)".into(),
-        );
+            seen
+        };
+        LoopSides { left: flood(&seeds_l), right: flood(&seeds_r) }
     }
-    let side_vertices = |side: &[bool]| -> Vec<u32> {
+
+    /// The vertices of the triangles of `side` that are not on the loop, sorted.
+    fn vertices(&self, topo: &Topology, side: &[bool], on_loop: &[bool]) -> Vec<u32> {
+        let n = on_loop.len();
         let mut inside = vec![false; n];
         for (f, &s) in side.iter().enumerate() {
             if s {
@@ -280,63 +310,60 @@ fn region_interior(topo: &Topology, spec: &RegionSpec, n: usize) -> std::result:
             }
         }
         (0..n as u32).filter(|&v| inside[v as usize]).collect()
-    };
-    let (lv, rv) = (side_vertices(&left), side_vertices(&right));
-    match &spec.interior {
-        Some(given) => {
-            let mut seen = std::collections::HashSet::with_capacity(given.len());
-            for &v in given {
-                if on_loop[v as usize] {
-                    return Err(format!("vertex {v} is listed both on the boundary loop and in the interior"));
+    }
+
+    /// The enclosed side's vertices (`lv` left, `rv` right): the only side with triangles; else
+    /// the side that does not reach the mesh border (apart from the loop's own edges); else the
+    /// left side (loops run counter-clockwise seen from outside).
+    fn enclosed(&self, topo: &Topology, loop_edges: &std::collections::HashSet<(u32, u32)>, lv: Vec<u32>, rv: Vec<u32>) -> Vec<u32> {
+        let nl = self.left.iter().filter(|&&s| s).count();
+        let nr = self.right.iter().filter(|&&s| s).count();
+        let touches_border = |side: &[bool]| {
+            side.iter().enumerate().any(|(f, &s)| {
+                s && {
+                    let t = topo.triangles[f];
+                    (0..3).any(|k| {
+                        let (a, b) = (t[k], t[(k + 1) % 3]);
+                        topo.half(b, a).is_none() && !loop_edges.contains(&(a.min(b), a.max(b)))
+                    })
                 }
-                if !seen.insert(v) {
-                    return Err(format!("interior vertex {v} is listed twice"));
-                }
+            })
+        };
+        if nl == 0 {
+            rv
+        } else if nr == 0 {
+            lv
+        } else {
+            match (touches_border(&self.left), touches_border(&self.right)) {
+                (true, false) => rv,
+                _ => lv,
             }
-            let in_l: std::collections::HashSet<u32> = lv.iter().copied().collect();
-            let in_r: std::collections::HashSet<u32> = rv.iter().copied().collect();
-            if !given.iter().all(|v| in_l.contains(v)) && !given.iter().all(|v| in_r.contains(v)) {
-                // Name a vertex that is on neither side, or on the minority side.
-                let bad =
-                    given.iter().find(|v| !in_l.contains(v) && !in_r.contains(v)).or_else(|| given.iter().find(|v| !in_l.contains(v))).copied().unwrap_or(0);
-                return Err(format!(
-                    "interior vertex {bad} is not enclosed by the boundary loop (the listed interior lies on both sides of the loop, or off it)"
-                ));
-            }
-            let mut v = given.clone();
-            v.sort_unstable();
-            Ok(v)
-        }
-        None => {
-            // The enclosed side: the only side with triangles; else the side that does not reach
-            // the mesh border (apart from the loop's own edges); else the left side (loops run
-            // counter-clockwise seen from outside).
-            let nl = left.iter().filter(|&&s| s).count();
-            let nr = right.iter().filter(|&&s| s).count();
-            let touches_border = |side: &[bool]| {
-                side.iter().enumerate().any(|(f, &s)| {
-                    s && {
-                        let t = topo.triangles[f];
-                        (0..3).any(|k| {
-                            let (a, b) = (t[k], t[(k + 1) % 3]);
-                            topo.half(b, a).is_none() && !loop_edges.contains(&(a.min(b), a.max(b)))
-                        })
-                    }
-                })
-            };
-            let pick = if nl == 0 {
-                &rv
-            } else if nr == 0 {
-                &lv
-            } else {
-                match (touches_border(&left), touches_border(&right)) {
-                    (true, false) => &rv,
-                    _ => &lv,
-                }
-            };
-            Ok(pick.clone())
         }
     }
+}
+
+/// A given interior, checked: off the loop, no vertex twice, all on one side of it (`lv` the
+/// left side's vertices, `rv` the right's). Returned sorted.
+fn given_interior(given: &[u32], on_loop: &[bool], lv: &[u32], rv: &[u32]) -> std::result::Result<Vec<u32>, String> {
+    let mut seen = std::collections::HashSet::with_capacity(given.len());
+    for &v in given {
+        if on_loop[v as usize] {
+            return Err(format!("vertex {v} is listed both on the boundary loop and in the interior"));
+        }
+        if !seen.insert(v) {
+            return Err(format!("interior vertex {v} is listed twice"));
+        }
+    }
+    let in_l: std::collections::HashSet<u32> = lv.iter().copied().collect();
+    let in_r: std::collections::HashSet<u32> = rv.iter().copied().collect();
+    if !given.iter().all(|v| in_l.contains(v)) && !given.iter().all(|v| in_r.contains(v)) {
+        // Name a vertex that is on neither side, or on the minority side.
+        let bad = given.iter().find(|v| !in_l.contains(v) && !in_r.contains(v)).or_else(|| given.iter().find(|v| !in_l.contains(v))).copied().unwrap_or(0);
+        return Err(format!("interior vertex {bad} is not enclosed by the boundary loop (the listed interior lies on both sides of the loop, or off it)"));
+    }
+    let mut v = given.to_vec();
+    v.sort_unstable();
+    Ok(v)
 }
 
 // ---------------------------------------------------------------------------------------------

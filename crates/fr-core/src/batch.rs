@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use crate::mesh::Aabb;
 
 /// Batches at least this large run in Morton order of their query points.
-const BATCH_SORT_MIN: usize = 2048;
+pub(crate) const BATCH_SORT_MIN: usize = 2048;
 
 /// Spreads the low 21 bits of `x` to every third bit.
 #[inline]

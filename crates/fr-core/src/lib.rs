@@ -8,6 +8,8 @@
 //! | [`mesh`] | the triangle mesh with its own UV indices |
 //! | [`io`] | OBJ/MTL, glTF/GLB, PLY, landmark JSON, atomic writes (the only module doing file I/O) |
 //! | [`clean`] | cleaning a scan: duplicate vertices, degenerate triangles, noise pieces, orientation |
+//! | [`topology`] | mesh adjacency: edges with their triangles, half-edges, border, neighbours |
+//! | [`batch`] | parallel batches of queries in Morton order, results by query index |
 //! | [`spatial`] | k-d tree over points (kiddo) |
 //! | [`bvh`] | BVH over triangles: closest points and ray casts |
 //! | [`rigid`] | SVD rigid / similarity fit (Kabsch, Umeyama) |
@@ -23,9 +25,27 @@
 //! | [`animation`] | regions, marker training, markers → boundary → interior, retargeting |
 //! | [`pipeline`] | the stages composed, with documented parameters |
 //!
-//! Conventions: lengths in parameter structs are relative to the target's bounding-box diagonal
-//! unless their name ends in `_abs`; angles are in radians; transforms are named
-//! `target_from_source`.
+//! The layers these modules form and which way their imports run are in the repository's
+//! `ARCHITECTURE.md` (checked by `tests/layers.rs` of this crate).
+//!
+//! # Conventions
+//!
+//! Lengths in parameter structs and reports are relative unless their name ends in `_abs`, and
+//! each field's doc says relative to what. Which reference a length uses follows what it
+//! measures:
+//!
+//! | reference | fields |
+//! | --- | --- |
+//! | the **target's** bounding-box diagonal D (distances on the scan) | every length of [`icp::IcpParams`] (also as the pipeline's ICP and the landmark regions' ICP), the fine alignment gate ([`align::AlignParams`]), the refinement gates ([`refine::RefineParams`]), the basis fit's gate ([`basis::BasisParams`]), the face-area gate, the texture casts ([`texture::CastParams`]), every reported surface error and residual |
+//! | the **source's** diagonal (lengths on the face model) | TPS λ (the pipeline's landmark TPS, the refinement stages, the retargeting deformation in [`animation`]), the landmark search's region radii ([`landmarks::LandmarkSearchParams`]: the aligned source's), the alignment score's inlier gate (the scaled source's) |
+//! | the mesh's own diagonal | [`clean::CleanParams::merge_distance`] |
+//! | a ratio | the alignment's scale hypotheses (multiples of target / source diagonal); the marker ridge λ (of the mean squared marker displacement) |
+//!
+//! Angles are in radians; transforms are named `target_from_source`.
+
+// `!(x > 0.0)` and friends are deliberate throughout: they are also true for NaN, which must be
+// rejected (`x <= 0.0` would let NaN through).
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod align;
 pub mod animation;
@@ -55,7 +75,9 @@ pub mod tps;
 pub use error::{Error, Result};
 pub use mesh::{Aabb, Mesh, TextureRef, UvChannel};
 
-/// Reports progress of long work: `(stage, done, total)`. Stages call it from one thread at a time.
+/// Reports progress of long work: `(stage, done, total)`, from one thread at a time. Today only
+/// [`pipeline::register`] calls it, once as each stage starts (`done = 0, total = 1`) and once
+/// as it ends (`1, 1`), stage names as in the report's timings; no stage reports finer counts.
 pub type Progress<'a> = &'a (dyn Fn(&str, u64, u64) + Sync);
 
 /// fr-core's version, written into reports.

@@ -105,6 +105,36 @@ fn argmax(values: impl Iterator<Item = f64>) -> usize {
     best.0
 }
 
+/// An even spatial subset of about `max_points` of `points` (at most `max_points`): the first
+/// point (in index order) of every occupied cell of a cubic grid whose cell size is chosen so
+/// that the occupied cells number at most `max_points`. Deterministic; indices in increasing order.
+pub fn voxel_subsample(points: &[DVec3], max_points: usize) -> Vec<u32> {
+    if points.len() <= max_points {
+        return (0..points.len() as u32).collect();
+    }
+    let b = Aabb::from_points(points);
+    let diag = b.diagonal().max(f64::MIN_POSITIVE);
+    // Points on a surface: occupied cells grow like (extent / h)²; start there and correct.
+    let mut h = diag / (max_points.max(1) as f64).sqrt();
+    loop {
+        let mut seen = std::collections::HashSet::with_capacity(2 * max_points);
+        let mut keep = Vec::with_capacity(max_points);
+        for (i, p) in points.iter().enumerate() {
+            let c = ((*p - b.min) / h).floor();
+            if seen.insert((c.x as i64, c.y as i64, c.z as i64)) {
+                keep.push(i as u32);
+                if keep.len() > max_points {
+                    break;
+                }
+            }
+        }
+        if keep.len() <= max_points {
+            return keep;
+        }
+        h *= 1.15;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -158,35 +188,5 @@ mod tests {
         assert!(qs.iter().zip(&batch).all(|(q, b)| tree.nearest(*q) == *b));
         let rev: Vec<u32> = (0..qs.len() as u32).rev().collect();
         assert_eq!(tree.nearest_in_order(&qs, &rev), batch);
-    }
-}
-
-/// An even spatial subset of about `max_points` of `points` (at most `max_points`): the first
-/// point (in index order) of every occupied cell of a cubic grid whose cell size is chosen so
-/// that the occupied cells number at most `max_points`. Deterministic; indices in increasing order.
-pub fn voxel_subsample(points: &[DVec3], max_points: usize) -> Vec<u32> {
-    if points.len() <= max_points {
-        return (0..points.len() as u32).collect();
-    }
-    let b = Aabb::from_points(points);
-    let diag = b.diagonal().max(f64::MIN_POSITIVE);
-    // Points on a surface: occupied cells grow like (extent / h)²; start there and correct.
-    let mut h = diag / (max_points.max(1) as f64).sqrt();
-    loop {
-        let mut seen = std::collections::HashSet::with_capacity(2 * max_points);
-        let mut keep = Vec::with_capacity(max_points);
-        for (i, p) in points.iter().enumerate() {
-            let c = ((*p - b.min) / h).floor();
-            if seen.insert((c.x as i64, c.y as i64, c.z as i64)) {
-                keep.push(i as u32);
-                if keep.len() > max_points {
-                    break;
-                }
-            }
-        }
-        if keep.len() <= max_points {
-            return keep;
-        }
-        h *= 1.15;
     }
 }

@@ -33,9 +33,6 @@
 //! benchmarks (8.8e-4 mm on a 230 mm head at K = 1000, `bench/RESULTS.md`; the unit test bounds
 //! it by 1e-4), fine for previews and benchmarks, not used by registration.
 
-// `!(x > 0.0)` and friends are deliberate: they are also true for NaN, which must be rejected.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
-
 use glam::{DMat3, DVec3};
 use nalgebra::Matrix3;
 use rayon::prelude::*;

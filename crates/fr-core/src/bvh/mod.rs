@@ -101,8 +101,6 @@
 //! [`Bvh::new`]; barycentrics `(w0, w1, w2)` refer to its corners `a, b, c` and sum to 1 (up to
 //! rounding): `point = w0·a + w1·b + w2·c`.
 
-// `!(x > 0.0)` and friends are deliberate: they are also true for NaN, which must be rejected.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
 // Lane loops index several arrays in step (the shape that vectorises).
 #![allow(clippy::needless_range_loop)]
 

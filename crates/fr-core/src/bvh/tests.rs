@@ -2,11 +2,12 @@
 //! and far-from-origin inputs: results bit-identical, pruning conservative.
 
 use super::build::{BNode, Prim, SAH_MAX_DEPTH, build_rec};
-use super::layout::{EMPTY, Node, Packet, WIDTH, f32_down, f32_up};
+use super::layout::{Node, Packet, WIDTH, f32_down, f32_up};
 use super::ray::RayPre;
 use super::traverse::MAX_DEPTH;
 use super::triangle::closest_on_segment;
 use super::*;
+use crate::batch::BATCH_SORT_MIN;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

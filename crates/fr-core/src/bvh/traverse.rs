@@ -261,10 +261,10 @@ impl Bvh {
                 }
                 let Some((_, w)) = slot else { continue };
                 busy = true;
-                if !w.step(self, stack) {
-                    if let Some((k, w)) = slot.take() {
-                        out[k] = done(Some(w.q));
-                    }
+                if !w.step(self, stack)
+                    && let Some((k, w)) = slot.take()
+                {
+                    out[k] = done(Some(w.q));
                 }
             }
             if !busy {
