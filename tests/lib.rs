@@ -40,9 +40,21 @@ pub fn cases() -> Vec<Case> {
     v
 }
 
-/// Registers `src` onto `tgt` with fr-core's pipeline (default parameters but `mode`).
+/// The shape basis a test registration uses.
+pub enum Basis<'a> {
+    /// None: landmarks, TPS and the dense refinement only.
+    None,
+    /// fr's built-in face prior, carried onto the source (what `fr register` uses by default in
+    /// refined mode).
+    Prior,
+    /// The source's own basis files (glTF morph targets).
+    Files(&'a [PathBuf]),
+}
+
+/// Registers `src` onto `tgt` as `fr register` does by default (default parameters but `mode`;
+/// in refined mode with the built-in face prior).
 pub fn register(src: &Path, src_lm: &Path, tgt: &Path, tgt_lm: Option<&Path>, mode: Mode) -> Registration {
-    register_with_basis(src, src_lm, tgt, tgt_lm, &[], mode)
+    register_as(src, src_lm, tgt, tgt_lm, Basis::Prior, mode)
 }
 
 /// The bundled ICT face's shape basis files: its 40 identity modes and 53 expression blendshapes.
@@ -50,8 +62,14 @@ pub fn ict_basis() -> Vec<PathBuf> {
     vec![assets().join("ict_face/ict_face_identity.glb"), assets().join("ict_face/ict_face_expressions.glb")]
 }
 
-/// [`register`] with the source's shape basis read from `basis` (glTF morph targets; none = no basis).
+/// [`register`] with the source's shape basis read from `basis` (glTF morph targets; none = no
+/// basis and no prior).
 pub fn register_with_basis(src: &Path, src_lm: &Path, tgt: &Path, tgt_lm: Option<&Path>, basis: &[PathBuf], mode: Mode) -> Registration {
+    register_as(src, src_lm, tgt, tgt_lm, if basis.is_empty() { Basis::None } else { Basis::Files(basis) }, mode)
+}
+
+/// [`register`] with the shape basis chosen by `basis`.
+pub fn register_as(src: &Path, src_lm: &Path, tgt: &Path, tgt_lm: Option<&Path>, basis: Basis, mode: Mode) -> Registration {
     let source = io::read_mesh(src, &io::Limits::default()).unwrap();
     let sl = io::read_source_landmarks(src_lm).unwrap();
     let target = io::read_mesh(tgt, &io::Limits::default()).unwrap();
@@ -69,8 +87,19 @@ pub fn register_with_basis(src: &Path, src_lm: &Path, tgt: &Path, tgt_lm: Option
         },
     };
     let mut b = fr_core::basis::ShapeBasis::default();
-    for p in basis {
-        b.extend(io::read_shape_basis(p, source.positions.len(), &io::Limits::default()).unwrap());
+    match basis {
+        Basis::None => {}
+        Basis::Prior => {
+            if mode == Mode::Refined {
+                let prior = io::prior::builtin_prior().unwrap();
+                b = io::prior::source_prior(&prior, &source, &sl, &Default::default(), None).unwrap().0;
+            }
+        }
+        Basis::Files(files) => {
+            for p in files {
+                b.extend(io::read_shape_basis(p, source.positions.len(), &io::Limits::default()).unwrap());
+            }
+        }
     }
     let b = (!b.is_empty()).then_some(&b);
     let params = RegisterParams { mode, ..Default::default() };

@@ -209,6 +209,8 @@ fn demo(d: &DemoArgs, started: Instant) -> Result<()> {
         mode: d.mode,
         out: d.out.clone(),
         config: None,
+        no_prior: false,
+        prior_cache: None,
         quiet: false,
         texture: texture::TextureOpts { texture: !d.no_texture, ..Default::default() },
     };

@@ -59,6 +59,15 @@ pub struct RegisterArgs {
     /// file's "mode". The parameters used are written in report.json.
     #[arg(long, value_name = "PARAMS.json")]
     pub config: Option<PathBuf>,
+    /// Do not fit fr's built-in face prior (ICT-FaceKit identity modes and expression
+    /// blendshapes, carried onto any source topology) before the landmark TPS. The prior is
+    /// used in refined mode when no --src-basis is given.
+    #[arg(long)]
+    pub no_prior: bool,
+    /// Folder for the cached transfers of the prior onto source faces (default: $FR_CACHE_DIR,
+    /// else $XDG_CACHE_HOME/fr, else $HOME/.cache/fr).
+    #[arg(long, value_name = "DIR")]
+    pub prior_cache: Option<PathBuf>,
     /// No progress output.
     #[arg(long)]
     pub quiet: bool,
@@ -82,9 +91,53 @@ struct CliReport<'a> {
     register_seconds: f64,
     /// Writing outputs, seconds.
     write_seconds: f64,
+    /// Which shape prior the fit used, and where its modes came from.
+    prior: PriorSection,
     registration: &'a fr_core::pipeline::RegisterReport,
     /// Texture transfer (`--texture`): hit rates, texels covered, timings; null without --texture.
     texture: Option<&'a crate::texture::TextureSection>,
+}
+
+/// The report's `prior` section.
+#[derive(Serialize)]
+struct PriorSection {
+    /// "builtin" (fr's face prior), "src_basis" (the --src-basis files) or "none".
+    used: &'static str,
+    /// Why, when it is not the built-in prior.
+    reason: Option<String>,
+    /// The built-in prior's transfer onto this source (cached or computed).
+    builtin: Option<io::prior::PriorOrigin>,
+}
+
+/// The cache folder of prior transfers: --prior-cache, else $FR_CACHE_DIR, $XDG_CACHE_HOME/fr,
+/// $HOME/.cache/fr.
+fn prior_cache_dir(arg: Option<&PathBuf>) -> Option<PathBuf> {
+    let env = |k: &str| std::env::var_os(k).filter(|v| !v.is_empty()).map(PathBuf::from);
+    arg.cloned().or_else(|| env("FR_CACHE_DIR")).or_else(|| env("XDG_CACHE_HOME").map(|d| d.join("fr"))).or_else(|| env("HOME").map(|d| d.join(".cache/fr")))
+}
+
+/// The shape basis the fit uses (--src-basis, else the built-in prior in refined mode).
+fn choose_basis(
+    args: &RegisterArgs,
+    mode: Mode,
+    source: &fr_core::Mesh,
+    source_landmarks: &[fr_core::landmarks::SourceLandmark],
+    basis: fr_core::basis::ShapeBasis,
+) -> Result<(fr_core::basis::ShapeBasis, PriorSection)> {
+    let none = |reason: &str| PriorSection { used: "none", reason: Some(reason.to_string()), builtin: None };
+    if !basis.is_empty() {
+        return Ok((basis, PriorSection { used: "src_basis", reason: Some("--src-basis given: it replaces the built-in prior".into()), builtin: None }));
+    }
+    if mode == Mode::Seed {
+        return Ok((basis, none("mode seed: landmarks + TPS only")));
+    }
+    if args.no_prior {
+        return Ok((basis, none("--no-prior")));
+    }
+    let prior = io::prior::builtin_prior()?;
+    let cache = prior_cache_dir(args.prior_cache.as_ref());
+    let (basis, origin) = io::prior::source_prior(&prior, source, source_landmarks, &Default::default(), cache.as_deref())?;
+    Ok((basis, PriorSection { used: "builtin", reason: None, builtin: Some(origin) }))
 }
 
 #[derive(Serialize)]
@@ -185,6 +238,8 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
         }
     };
     let t_reg = Instant::now();
+    progress("prior", 0, 1);
+    let (basis, prior_section) = choose_basis(args, params.mode, &source, &source_landmarks, basis)?;
     let reg = pipeline::register_with_basis(&input, (!basis.is_empty()).then_some(&basis), &params, Some(&progress));
     if let Some(b) = &bar {
         b.finish_and_clear();
@@ -227,6 +282,7 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
         read_seconds,
         register_seconds,
         write_seconds,
+        prior: prior_section,
         registration: &reg.report,
         texture: texture_section.as_ref(),
     };

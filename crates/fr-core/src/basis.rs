@@ -23,7 +23,7 @@ use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::refine::{Pair, RefineTarget, pair};
+use crate::correspondence::{Gates, Pair, SurfaceTarget, pair};
 use crate::rigid::Similarity;
 use crate::spatial::farthest_point_sample;
 use crate::{Error, Mesh, Result};
@@ -95,9 +95,14 @@ pub struct BasisParams {
     pub initial_regularization: f64,
     /// Factor per step. Default 0.7.
     pub regularization_decay: f64,
-    /// Weight of each landmark match, in samples. Default 2. (The pipeline passes only the
-    /// user's given landmarks: searched ones are less accurate than this fit.)
+    /// Weight of each given landmark match, in samples. Default 2.
     pub landmark_weight: f64,
+    /// Weight of a searched landmark relative to a given one, times its search confidence
+    /// (searched ones are less accurate than the fit they guide). Default 0.
+    pub searched_landmark_weight: f64,
+    /// Start from the similarity fitted to the landmark matches (true) instead of the one the
+    /// landmark search started from. Default true.
+    pub init_from_landmarks: bool,
     /// Weight of the point-to-point term of the samples beside their point-to-plane one.
     /// Default 0 (on the bundled cases 0.01 gave the same fits at 4× the cost).
     pub point_weight: f64,
@@ -121,6 +126,8 @@ impl Default for BasisParams {
             initial_regularization: 1.0,
             regularization_decay: 0.7,
             landmark_weight: 2.0,
+            searched_landmark_weight: 0.0,
+            init_from_landmarks: true,
             point_weight: 0.0,
             max_distance: 0.05,
             max_normal_angle: 35f64.to_radians(),
@@ -161,20 +168,20 @@ pub struct BasisFit {
 }
 
 /// Fits `basis` (on `source`'s vertices) and a similarity to the target, starting from `init`;
-/// `landmarks` are `(source vertex, target position)` matches kept in every iteration.
+/// `landmarks` are `(source vertex, target position, weight)` matches kept in every iteration,
+/// each weighing `weight × landmark_weight` samples.
 pub fn fit_basis(
     source: &Mesh,
     basis: &ShapeBasis,
-    landmarks: &[(u32, DVec3)],
+    landmarks: &[(u32, DVec3, f64)],
     init: Similarity,
-    target: &RefineTarget,
+    target: &SurfaceTarget,
     params: &BasisParams,
 ) -> Result<BasisFit> {
     basis.validate(source.positions.len(), "shape basis")?;
     let k = basis.len();
     let diag = target.mesh.bounds().diagonal();
-    let gate = params.max_distance * diag;
-    let cos_min = params.max_normal_angle.cos();
+    let gates = Gates { distance_abs: params.max_distance * diag, cos_min: params.max_normal_angle.cos(), reject_border: params.reject_border };
     let samples = farthest_point_sample(&source.positions, params.samples);
     let n_s = samples.len();
 
@@ -191,16 +198,16 @@ pub fn fit_basis(
         let shape = basis.apply(&source.positions, &c);
         let model: Vec<DVec3> = shape.iter().map(|&p| s.apply(p)).collect();
         let normals = source.vertex_normals_at(&model);
-        let pairs: Vec<Pair> = samples.par_iter().map(|&v| pair(model[v as usize], normals[v as usize], target, gate, cos_min, params.reject_border)).collect();
+        let pairs: Vec<Pair> = samples.par_iter().map(|&v| pair(model[v as usize], normals[v as usize], target, &gates)).collect();
         let inv = s.inverse();
         // (vertex, target point in the source frame, its normal in the source frame or zero for
         // a landmark, point-to-point weight)
         let mut used: Vec<(u32, DVec3, DVec3, f64)> = Vec::with_capacity(n_s + landmarks.len());
         let mut sq = 0.0;
         for (&v, p) in samples.iter().zip(&pairs) {
-            if let Pair::Ok(q, d, t) = p {
-                used.push((v, inv.apply(*q), inv.rotate(target.face_normals[*t as usize]), params.point_weight));
-                sq += d * d;
+            if let Pair::Accepted { point, distance, triangle } = *p {
+                used.push((v, inv.apply(point), inv.rotate(target.face_normals[triangle as usize]), params.point_weight));
+                sq += distance * distance;
             }
         }
         accepted = used.len();
@@ -219,7 +226,7 @@ pub fn fit_basis(
             break;
         }
         prev = r;
-        used.extend(landmarks.iter().map(|&(v, q)| (v, inv.apply(q), DVec3::ZERO, params.landmark_weight)));
+        used.extend(landmarks.iter().map(|&(v, q, w)| (v, inv.apply(q), DVec3::ZERO, w * params.landmark_weight)));
 
         // Rows: n·(…) for samples, then 3 point-to-point rows per pair, all in the source frame.
         // Unknowns [δc (k), ω (3), τ (3), σ]; the linearised model of vertex v is
@@ -315,7 +322,7 @@ mod tests {
         let bvh = Bvh::from_mesh(&target_mesh);
         let face_normals = target_mesh.face_normals();
         let border = target_mesh.border_vertices();
-        let rt = RefineTarget { mesh: &target_mesh, bvh: &bvh, face_normals: &face_normals, border: &border };
+        let rt = SurfaceTarget { mesh: &target_mesh, bvh: &bvh, face_normals: &face_normals, border: &border };
         // Start a little off: 0.05 rad, 3 % scale, a shift.
         let init = Similarity {
             rotation: DMat3::from_axis_angle(DVec3::new(-2.0, 1.0, 0.5).normalize(), 0.05) * s_true.rotation,

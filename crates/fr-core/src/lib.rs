@@ -11,10 +11,12 @@
 //! | [`spatial`] | k-d tree over points (kiddo) |
 //! | [`bvh`] | BVH over triangles: closest points and ray casts |
 //! | [`rigid`] | SVD rigid / similarity fit (Kabsch, Umeyama) |
+//! | [`correspondence`] | gated closest-point pairs on a target surface (basis fit, refinement) |
 //! | [`icp`] | point-to-point ICP with PCL's stopping criteria |
 //! | [`align`] | initial alignment, from landmarks or fully automatic |
 //! | [`landmarks`] | landmark sets and the regional-ICP landmark search |
 //! | [`basis`] | fitting the source's linear shape basis (identity modes, blendshapes) to the target |
+//! | [`prior`] | the face prior: a template's modes carried onto any source topology |
 //! | [`tps`] | thin-plate spline φ(r) = r: fit by dense LU, warp, Jacobian |
 //! | [`refine`] | dense non-rigid refinement after the landmark TPS |
 //! | [`texture`] | texture transfer: per-vertex UV transfer and texture map synthesis |
@@ -32,6 +34,7 @@ pub mod animation;
 pub mod basis;
 pub mod bvh;
 pub mod clean;
+pub mod correspondence;
 pub mod error;
 pub mod icp;
 pub mod io;
@@ -41,6 +44,7 @@ pub mod mesh;
 pub mod metrics;
 pub mod mvc;
 pub mod pipeline;
+pub mod prior;
 pub mod refine;
 pub mod rigid;
 pub mod spatial;

@@ -14,10 +14,11 @@ use crate::align::{self, AlignParams, Alignment};
 use crate::basis::{self, BasisFit, BasisParams, ShapeBasis};
 use crate::bvh::Bvh;
 use crate::clean::{self, CleanParams, CleanReport};
+use crate::correspondence::SurfaceTarget;
 use crate::icp::{self, Cloud, IcpParams, IcpTarget};
 use crate::landmarks::{self, LandmarkMatch, LandmarkSearchParams, SourceLandmark, TargetLandmark};
 use crate::metrics::{self, ErrorStats};
-use crate::refine::{self, RefineParams, RefineStage, RefineTarget};
+use crate::refine::{self, Anchor, RefineParams, RefineStage};
 use crate::spatial::PointTree;
 use crate::tps::Tps;
 use crate::{Error, Mesh, Progress, Result};
@@ -438,12 +439,18 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
         clock.stop("landmarks");
 
         // The rest shape the TPS starts from: the source, or the source plus its fitted basis.
-        let rt = RefineTarget { mesh: target, bvh: &bvh, face_normals: &face_normals, border: &border };
+        let rt = SurfaceTarget { mesh: target, bvh: &bvh, face_normals: &face_normals, border: &border };
         let (rest, basis_fit) = match basis {
             Some(b) if params.mode == Mode::Refined => {
                 clock.start("basis_fit");
-                let lm_pairs: Vec<(u32, DVec3)> = matches.iter().filter(|m| m.given).map(|m| (m.vertex, m.target.point())).collect();
-                let fit = basis::fit_basis(source, b, &lm_pairs, target_from_source, &rt, &params.basis)?;
+                let lm_pairs: Vec<(u32, DVec3, f64)> = matches
+                    .iter()
+                    .map(|m| (m.vertex, m.target.point(), if m.given { 1.0 } else { params.basis.searched_landmark_weight * m.confidence }))
+                    .filter(|l| l.2 > 0.0)
+                    .collect();
+                let init =
+                    if params.basis.init_from_landmarks { landmark_similarity(source, &matches).unwrap_or(target_from_source) } else { target_from_source };
+                let fit = basis::fit_basis(source, b, &lm_pairs, init, &rt, &params.basis)?;
                 let rest = source.with_positions(b.apply(&source.positions, &fit.coefficients));
                 clock.stop("basis_fit");
                 if !params.basis_landmark_search {
@@ -492,8 +499,8 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
             }
             Mode::Refined => {
                 clock.start("refine");
-                let lm_pairs: Vec<(u32, DVec3)> = matches.iter().map(|m| (m.vertex, m.target.point())).collect();
-                let r = refine::refine(rest, &seed_positions, &lm_pairs, &rt, &params.refine)?;
+                let anchors: Vec<Anchor> = matches.iter().map(|m| Anchor { vertex: m.vertex, target: m.target.point(), given: m.given }).collect();
+                let r = refine::refine(rest, &seed_positions, &anchors, &rt, &params.refine)?;
                 clock.stop("refine");
                 let e = metrics::surface_error(&r.tps_positions, &bvh, &target.triangles, &border, params.face_gate, diag);
                 (r.positions, r.stages, Some(e.stats))
@@ -574,6 +581,15 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
         face_area: err.face_area,
         report,
     })
+}
+
+/// The similarity that best maps the source's landmark vertices onto their matches (at least 4).
+fn landmark_similarity(source: &Mesh, matches: &[LandmarkMatch]) -> Option<crate::rigid::Similarity> {
+    if matches.len() < 4 {
+        return None;
+    }
+    let (s, d): (Vec<DVec3>, Vec<DVec3>) = matches.iter().map(|m| (source.positions[m.vertex as usize], m.target.point())).unzip();
+    crate::rigid::umeyama(&s, &d, None).ok()
 }
 
 /// One match per source landmark, in the source's order: given positions where the user gave

@@ -1,27 +1,45 @@
-//! Dense non-rigid refinement after the landmark TPS, so the fitted face lies on the scan between
-//! the landmarks too.
+//! Dense non-rigid refinement after the landmark TPS, so the fitted face lies on the scan's
+//! surface between the landmarks too — without sliding along it and without copying its noise.
 //!
-//! Stage k (regularised TPS on many automatic correspondences): with the current fitted positions
-//! X, every control vertex c (a farthest-point sample of the source) is paired with its closest
-//! point on the target surface, gated by distance, by normal agreement and by the target's
-//! border (so holes and cropped edges do not drag the face). A TPS from the *rest* source
-//! positions of landmarks ∪ accepted controls to their targets minimises
+//! A closest-point pull says two things: how far the fit is off the surface (along the
+//! surface's normal, which the data determines) and where along the surface it should be
+//! (tangential, which it does not: on a smooth patch every nearby point is about as close).
+//! Taking the tangential part as data makes a fit drift; so both stages pull along the
+//! target's normal only and leave the tangential placement to the landmarks, the prior and
+//! the deformation's stiffness.
+//!
+//! TPS stages (coarse to fine): with the current fitted positions X, every control vertex c (a
+//! farthest-point sample of the source) is paired with its closest target point q (gated by
+//! distance, normal agreement and the target's border, [`crate::correspondence`]); its target
+//! is the point-to-plane foot
 //!
 //! ```text
-//! Σᵢ ‖f(pᵢ) − qᵢ‖² + λₖ · bending(f)
+//! q̂_c = x_c + n_q n_qᵀ (q − x_c)  +  τ (I − n_q n_qᵀ)(q − x_c)       (τ = tangential_weight, default 0)
 //! ```
 //!
-//! with λ decreasing stage by stage (coarse to fine), and X = f(P).
+//! and a TPS from the *rest* source positions of landmarks ∪ accepted controls minimises
+//! `Σ_c ‖f(p_c) − q̂_c‖² + Σ_l ‖f(p_l) − L_l‖² / ρ + λₖ · bending(f)`, with λ decreasing stage
+//! by stage and the landmarks held ρ = `landmark_regularization` times stiffer; X = f(P).
 //!
-//! Projection passes: each vertex's offset to its closest target point (same gates) is smoothed
-//! over the mesh (vertices without a valid offset take their neighbours' mean), then added; the
-//! last pass snaps the valid vertices onto the surface exactly.
+//! Surface passes: each vertex's offset along its own normal to the target, hᵢ⁰ = nᵢ·(qᵢ − xᵢ)
+//! (same gates, the tighter projection gate), is smoothed over the mesh by solving
+//!
+//! ```text
+//! min_h  Σᵢ wᵢ (hᵢ − hᵢ⁰)²  +  α Σ_(i,j) edges (hᵢ − hⱼ)²,     α = (r / ℓ)²
+//! ```
+//!
+//! (wᵢ = 1 for a valid pair, 0 without one — those take a smooth fill from their neighbours —
+//! and large at given landmarks, whose offset is 0; r = `surface_smoothing` × the source
+//! diagonal, ℓ the mean edge length), by conjugate gradients; then xᵢ += hᵢ nᵢ. The offsets'
+//! noise averages out over a radius of about r while the shape the TPS and the prior give is
+//! kept; moves that would fold a triangle are undone. `snap` adds the former last pass that
+//! puts every valid vertex exactly on the scan (it copies the scan's noise into the fit).
 
 use glam::DVec3;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::bvh::Bvh;
+use crate::correspondence::{Gates, Pair, SurfaceTarget, pair};
 use crate::spatial::farthest_point_sample;
 use crate::tps::Tps;
 use crate::{Mesh, Result};
@@ -37,17 +55,30 @@ pub struct RefineParams {
     pub control_points: usize,
     /// Correspondence gate relative to the target diagonal, for the TPS stages. Default 0.05.
     pub max_distance: f64,
-    /// Correspondence gate relative to the target diagonal, for the projection passes.
+    /// Correspondence gate relative to the target diagonal, for the surface passes.
     /// Default 0.01.
     pub projection_max_distance: f64,
     /// Pairs whose normals differ by more than this are rejected (radians). Default 60°.
     pub max_normal_angle: f64,
     /// Reject correspondences on triangles that touch the target's border. Default true.
     pub reject_border: bool,
-    /// Projection passes after the TPS stages (the last one snaps). Default 3.
+    /// Surface passes after the TPS stages. Default 3.
     pub projection_passes: usize,
-    /// Smoothing iterations of the offsets in each projection pass but the last. Default 4.
+    /// Conjugate-gradient iterations of each surface pass's offset smoothing (0: offsets used
+    /// as measured). Default 60.
     pub smoothing_iterations: usize,
+    /// Smoothing radius r of the surface offsets, relative to the source's diagonal (a length
+    /// of the face). Default 0.012.
+    pub surface_smoothing: f64,
+    /// Share τ of the tangential part of a closest-point pull that the TPS stages follow
+    /// (0: along the target normal only; 1: the closest point itself). Default 0.
+    pub tangential_weight: f64,
+    /// λ of the landmarks in the TPS stages relative to the controls' (smaller holds them
+    /// closer to their matches). Default 0.01.
+    pub landmark_regularization: f64,
+    /// After the surface passes, put every vertex with a valid pair exactly onto the scan (the
+    /// fit then copies the scan's noise). Default false.
+    pub snap: bool,
 }
 
 impl Default for RefineParams {
@@ -60,7 +91,11 @@ impl Default for RefineParams {
             max_normal_angle: 60f64.to_radians(),
             reject_border: true,
             projection_passes: 3,
-            smoothing_iterations: 4,
+            smoothing_iterations: 60,
+            surface_smoothing: 0.012,
+            tangential_weight: 0.0,
+            landmark_regularization: 0.01,
+            snap: false,
         }
     }
 }
@@ -68,7 +103,7 @@ impl Default for RefineParams {
 /// What one refinement stage did.
 #[derive(Debug, Clone, Serialize)]
 pub struct RefineStage {
-    /// "tps" or "projection".
+    /// "tps", "surface" or "snap".
     pub kind: &'static str,
     /// λ (relative), for TPS stages.
     pub regularization: Option<f64>,
@@ -84,9 +119,12 @@ pub struct RefineStage {
     pub rejected_border: usize,
     /// RMS distance of the accepted pairs before the stage (target units).
     pub rmse_abs: f64,
-    /// Projection passes: vertices kept at their previous position because moving them would
-    /// have flipped a triangle.
+    /// Surface and snap passes: vertices kept at their previous position because moving them
+    /// would have folded a triangle.
     pub kept_against_folds: usize,
+    /// Surface passes: RMS of the measured normal offsets and of the smoothed ones applied
+    /// (target units); what the smoothing took out is mostly the scan's noise.
+    pub offset_rms_abs: Option<[f64; 2]>,
 }
 
 /// Result of the refinement.
@@ -96,41 +134,24 @@ pub struct Refined {
     pub positions: Vec<DVec3>,
     /// The last TPS stage (rest source → target frame), for Jacobians.
     pub tps: Option<Tps>,
-    /// Positions after the TPS stages, before the projection passes.
+    /// Positions after the TPS stages, before the surface passes.
     pub tps_positions: Vec<DVec3>,
+    /// Each vertex's pair in the last surface pass (its provenance: on scan data, or not and why).
+    pub last_pairs: Vec<Pair>,
     /// Stage reports.
     pub stages: Vec<RefineStage>,
 }
 
-/// The target side of the refinement.
-pub struct RefineTarget<'a> {
-    /// The target mesh.
-    pub mesh: &'a Mesh,
-    /// BVH over its triangles.
-    pub bvh: &'a Bvh,
-    /// Its unit face normals.
-    pub face_normals: &'a [DVec3],
-    /// Its border vertices.
-    pub border: &'a [bool],
-}
-
-pub(crate) enum Pair {
-    /// Closest point, distance, triangle.
-    Ok(DVec3, f64, u32),
-    Far,
-    Normal,
-    Border,
-}
-
-pub(crate) fn pair(x: DVec3, n: DVec3, target: &RefineTarget, gate_abs: f64, cos_min: f64, reject_border: bool) -> Pair {
-    let Some(h) = target.bvh.closest_point(x, gate_abs) else { return Pair::Far };
-    if n.dot(target.face_normals[h.triangle as usize]) < cos_min {
-        return Pair::Normal;
-    }
-    if reject_border && target.mesh.triangles[h.triangle as usize].iter().any(|&v| target.border[v as usize]) {
-        return Pair::Border;
-    }
-    Pair::Ok(h.point, h.distance, h.triangle)
+/// A landmark the refinement keeps: the source vertex, its target position, and whether the
+/// user gave it (held on its position in the surface passes) or it was searched.
+#[derive(Debug, Clone, Copy)]
+pub struct Anchor {
+    /// Source vertex.
+    pub vertex: u32,
+    /// Target position.
+    pub target: DVec3,
+    /// Given by the user.
+    pub given: bool,
 }
 
 fn tally(kind: &'static str, regularization: Option<f64>, pairs: &[Pair]) -> RefineStage {
@@ -144,13 +165,14 @@ fn tally(kind: &'static str, regularization: Option<f64>, pairs: &[Pair]) -> Ref
         rejected_border: 0,
         rmse_abs: 0.0,
         kept_against_folds: 0,
+        offset_rms_abs: None,
     };
     let mut sq = 0.0;
     for p in pairs {
         match p {
-            Pair::Ok(_, d, _) => {
+            Pair::Accepted { distance, .. } => {
                 s.accepted += 1;
-                sq += d * d;
+                sq += distance * distance;
             }
             Pair::Far => s.rejected_distance += 1,
             Pair::Normal => s.rejected_normal += 1,
@@ -162,7 +184,7 @@ fn tally(kind: &'static str, regularization: Option<f64>, pairs: &[Pair]) -> Ref
 }
 
 /// Moves back to `before` the vertices of every triangle that `after` folded (its normal turned
-/// by more than 60°: projection offsets are small, so such a turn is a fold, not a fit),
+/// by more than 60°: surface offsets are small, so such a turn is a fold, not a fit),
 /// repeating until none is left (or 8 rounds).
 /// Returns how many vertices were moved back.
 fn undo_folds(mesh: &Mesh, before: &[DVec3], after: &mut [DVec3]) -> usize {
@@ -188,84 +210,271 @@ fn undo_folds(mesh: &Mesh, before: &[DVec3], after: &mut [DVec3]) -> usize {
 }
 
 /// Refines `fitted` (the landmark-TPS result, one position per `source` vertex) onto the target.
-/// `landmarks` are `(source vertex, target position)` pairs kept in every TPS stage.
-pub fn refine(source: &Mesh, fitted: &[DVec3], landmarks: &[(u32, DVec3)], target: &RefineTarget, params: &RefineParams) -> Result<Refined> {
+/// `anchors` are the landmarks, kept in every stage.
+pub fn refine(source: &Mesh, fitted: &[DVec3], anchors: &[Anchor], target: &SurfaceTarget, params: &RefineParams) -> Result<Refined> {
     let diag = target.mesh.bounds().diagonal();
-    let src_diag = source.bounds().diagonal();
     let cos_min = params.max_normal_angle.cos();
-    let mut x = fitted.to_vec();
+    let tps_gates = Gates { distance_abs: params.max_distance * diag, cos_min, reject_border: params.reject_border };
     let mut stages = Vec::new();
-    let mut last_tps = None;
+    let (tps_positions, last_tps) = tps_stages(source, fitted, anchors, target, &tps_gates, params, &mut stages)?;
+    let mut x = tps_positions.clone();
+    let gates = Gates { distance_abs: params.projection_max_distance * diag, ..tps_gates };
+    let smoother = OffsetSmoother::new(source, &x, anchors, params.surface_smoothing * source.bounds().diagonal());
+    let mut last_pairs = Vec::new();
+    for _ in 0..params.projection_passes {
+        let (pairs, stage) = surface_pass(source, &mut x, target, &gates, &smoother, params.smoothing_iterations);
+        stages.push(stage);
+        last_pairs = pairs;
+    }
+    if params.snap {
+        let normals = source.vertex_normals_at(&x);
+        let pairs: Vec<Pair> = x.par_iter().zip(&normals).map(|(&p, &n)| pair(p, n, target, &gates)).collect();
+        let mut stage = tally("snap", None, &pairs);
+        let before = x.clone();
+        for (xi, p) in x.iter_mut().zip(&pairs) {
+            if let Pair::Accepted { point, .. } = p {
+                *xi = *point;
+            }
+        }
+        stage.kept_against_folds = undo_folds(source, &before, &mut x);
+        stages.push(stage);
+        last_pairs = pairs;
+    }
+    if last_pairs.is_empty() {
+        let normals = source.vertex_normals_at(&x);
+        last_pairs = x.par_iter().zip(&normals).map(|(&p, &n)| pair(p, n, target, &gates)).collect();
+    }
+    Ok(Refined { positions: x, tps: last_tps, tps_positions, last_pairs, stages })
+}
 
-    let is_landmark: std::collections::HashSet<u32> = landmarks.iter().map(|l| l.0).collect();
-    let controls: Vec<u32> = farthest_point_sample(&source.positions, params.control_points).into_iter().filter(|c| !is_landmark.contains(c)).collect();
+/// The regularised-TPS stages with point-to-plane targets (module docs).
+fn tps_stages(
+    source: &Mesh,
+    fitted: &[DVec3],
+    anchors: &[Anchor],
+    target: &SurfaceTarget,
+    gates: &Gates,
+    params: &RefineParams,
+    stages: &mut Vec<RefineStage>,
+) -> Result<(Vec<DVec3>, Option<Tps>)> {
+    let src_diag = source.bounds().diagonal();
+    let is_anchor: std::collections::HashSet<u32> = anchors.iter().map(|a| a.vertex).collect();
+    let controls: Vec<u32> = farthest_point_sample(&source.positions, params.control_points).into_iter().filter(|c| !is_anchor.contains(c)).collect();
+    let mut x = fitted.to_vec();
+    let mut last = None;
     for &lambda in &params.regularization {
         let normals = source.vertex_normals_at(&x);
-        let pairs: Vec<Pair> =
-            controls.par_iter().map(|&c| pair(x[c as usize], normals[c as usize], target, params.max_distance * diag, cos_min, params.reject_border)).collect();
+        let pairs: Vec<Pair> = controls.par_iter().map(|&c| pair(x[c as usize], normals[c as usize], target, gates)).collect();
         stages.push(tally("tps", Some(lambda), &pairs));
-        let mut src = Vec::with_capacity(landmarks.len() + controls.len());
-        let mut dst = Vec::with_capacity(src.capacity());
-        for &(v, q) in landmarks {
-            src.push(source.positions[v as usize]);
-            dst.push(q);
+        let (mut src, mut dst, mut lam) = (Vec::new(), Vec::new(), Vec::new());
+        for a in anchors {
+            src.push(source.positions[a.vertex as usize]);
+            dst.push(a.target);
+            lam.push(lambda * params.landmark_regularization * src_diag);
         }
         for (&c, p) in controls.iter().zip(&pairs) {
-            if let Pair::Ok(q, ..) = p {
+            if let Pair::Accepted { point, triangle, .. } = *p {
+                let xc = x[c as usize];
+                let n = target.face_normals[triangle as usize];
+                let d = point - xc;
+                let along = n * n.dot(d);
                 src.push(source.positions[c as usize]);
-                dst.push(*q);
+                dst.push(xc + along + params.tangential_weight * (d - along));
+                lam.push(lambda * src_diag);
             }
         }
-        let tps = Tps::fit(&src, &dst, lambda * src_diag)?;
+        let tps = Tps::fit_weighted(&src, &dst, &lam)?;
         x = tps.warp(&source.positions);
-        last_tps = Some(tps);
+        last = Some(tps);
+    }
+    Ok((x, last))
+}
+
+/// One surface pass: measured normal offsets, smoothed, applied, folds undone.
+fn surface_pass(
+    source: &Mesh,
+    x: &mut [DVec3],
+    target: &SurfaceTarget,
+    gates: &Gates,
+    smoother: &OffsetSmoother,
+    iterations: usize,
+) -> (Vec<Pair>, RefineStage) {
+    let normals = source.vertex_normals_at(x);
+    let pairs: Vec<Pair> = x.par_iter().zip(&normals).map(|(&p, &n)| pair(p, n, target, gates)).collect();
+    let mut stage = tally("surface", None, &pairs);
+    let measured: Vec<Option<f64>> = pairs
+        .iter()
+        .zip(x.iter())
+        .zip(&normals)
+        .map(|((p, &xi), &n)| if let Pair::Accepted { point, .. } = p { Some(n.dot(*point - xi)) } else { None })
+        .collect();
+    let h = smoother.smooth(&measured, iterations);
+    let rms = |v: &mut dyn Iterator<Item = f64>| {
+        let (s, n) = v.fold((0.0, 0usize), |(s, n), a| (s + a * a, n + 1));
+        if n > 0 { (s / n as f64).sqrt() } else { 0.0 }
+    };
+    stage.offset_rms_abs = Some([rms(&mut measured.iter().flatten().copied()), rms(&mut h.iter().copied())]);
+    let before = x.to_vec();
+    for ((xi, hi), n) in x.iter_mut().zip(&h).zip(&normals) {
+        *xi += *hi * *n;
+    }
+    stage.kept_against_folds = undo_folds(source, &before, x);
+    (pairs, stage)
+}
+
+/// The screened-Laplacian smoothing of per-vertex offsets (module docs), on the source's edges.
+struct OffsetSmoother {
+    neighbors: Vec<Vec<u32>>,
+    alpha: f64,
+    /// Given landmarks: offset held at 0 with this weight.
+    pinned: Vec<bool>,
+}
+
+/// Weight of a given landmark's zero offset, against 1 for a measured one.
+const PIN_WEIGHT: f64 = 1e3;
+
+impl OffsetSmoother {
+    fn new(source: &Mesh, x: &[DVec3], anchors: &[Anchor], radius_abs: f64) -> OffsetSmoother {
+        let neighbors = source.vertex_neighbors();
+        let (mut sum, mut n) = (0.0, 0usize);
+        for (i, nb) in neighbors.iter().enumerate() {
+            for &j in nb.iter().filter(|&&j| j as usize > i) {
+                sum += x[i].distance(x[j as usize]);
+                n += 1;
+            }
+        }
+        let edge = if n > 0 { sum / n as f64 } else { 1.0 };
+        let alpha = if edge > 0.0 { (radius_abs / edge).powi(2) } else { 0.0 };
+        let mut pinned = vec![false; x.len()];
+        for a in anchors.iter().filter(|a| a.given) {
+            pinned[a.vertex as usize] = true;
+        }
+        OffsetSmoother { neighbors, alpha, pinned }
     }
 
-    let tps_positions = x.clone();
-    let neighbors = source.vertex_neighbors();
-    for pass in 0..params.projection_passes {
-        let last = pass + 1 == params.projection_passes;
-        let normals = source.vertex_normals_at(&x);
-        let pairs: Vec<Pair> =
-            x.par_iter().zip(&normals).map(|(&p, &n)| pair(p, n, target, params.projection_max_distance * diag, cos_min, params.reject_border)).collect();
-        stages.push(tally("projection", None, &pairs));
-        let mut valid: Vec<bool> = pairs.iter().map(|p| matches!(p, Pair::Ok(..))).collect();
-        let mut off: Vec<DVec3> = pairs.iter().zip(&x).map(|(p, &xi)| if let Pair::Ok(q, ..) = p { *q - xi } else { DVec3::ZERO }).collect();
-        if !last {
-            for _ in 0..params.smoothing_iterations {
-                let (next, next_valid): (Vec<DVec3>, Vec<bool>) = (0..x.len())
-                    .into_par_iter()
-                    .map(|i| {
-                        let nb = &neighbors[i];
-                        let (mut sum, mut cnt) = (DVec3::ZERO, 0usize);
-                        for &j in nb {
-                            if valid[j as usize] {
-                                sum += off[j as usize];
-                                cnt += 1;
-                            }
-                        }
-                        match (valid[i], cnt) {
-                            (true, 0) => (off[i], true),
-                            (true, _) => (0.5 * off[i] + 0.5 * sum / cnt as f64, true),
-                            (false, 0) => (DVec3::ZERO, false),
-                            (false, _) => (sum / cnt as f64, true),
-                        }
-                    })
-                    .unzip();
-                off = next;
-                valid = next_valid;
+    /// The smoothed offsets of `measured` (None: no measurement), by preconditioned conjugate
+    /// gradients on (W + αL) h = W h⁰. Sums run in vertex order, so the result does not depend
+    /// on the thread count.
+    fn smooth(&self, measured: &[Option<f64>], iterations: usize) -> Vec<f64> {
+        let (w, h0): (Vec<f64>, Vec<f64>) =
+            measured.iter().zip(&self.pinned).map(|(m, &pin)| if pin { (PIN_WEIGHT, 0.0) } else { m.map_or((0.0, 0.0), |v| (1.0, v)) }).unzip();
+        if iterations == 0 || self.alpha == 0.0 {
+            return h0;
+        }
+        // A tiny screening keeps a component without measurements well posed (its offsets → 0).
+        let eps = 1e-6 * self.alpha;
+        let apply = |v: &[f64]| -> Vec<f64> {
+            (0..v.len())
+                .into_par_iter()
+                .map(|i| {
+                    let nb = &self.neighbors[i];
+                    let lap: f64 = nb.iter().map(|&j| v[i] - v[j as usize]).sum();
+                    (w[i] + eps) * v[i] + self.alpha * lap
+                })
+                .collect()
+        };
+        let diag: Vec<f64> = (0..w.len()).map(|i| w[i] + eps + self.alpha * self.neighbors[i].len() as f64).collect();
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        let b: Vec<f64> = w.iter().zip(&h0).map(|(w, h)| w * h).collect();
+        // Start from the measurements (the fill starts at 0).
+        let mut h = h0.clone();
+        let ah = apply(&h);
+        let mut r: Vec<f64> = b.iter().zip(&ah).map(|(b, a)| b - a).collect();
+        let mut z: Vec<f64> = r.iter().zip(&diag).map(|(r, d)| r / d).collect();
+        let mut p = z.clone();
+        let mut rz = dot(&r, &z);
+        let tol = 1e-12 * dot(&b, &b).max(f64::MIN_POSITIVE);
+        for _ in 0..iterations {
+            if dot(&r, &r) <= tol {
+                break;
+            }
+            let ap = apply(&p);
+            let pap = dot(&p, &ap);
+            if !(pap > 0.0) {
+                break;
+            }
+            let a = rz / pap;
+            for i in 0..h.len() {
+                h[i] += a * p[i];
+                r[i] -= a * ap[i];
+            }
+            z = r.iter().zip(&diag).map(|(r, d)| r / d).collect();
+            let rz_new = dot(&r, &z);
+            let beta = rz_new / rz;
+            rz = rz_new;
+            for i in 0..p.len() {
+                p[i] = z[i] + beta * p[i];
             }
         }
-        let before = x.clone();
-        for ((xi, o), v) in x.iter_mut().zip(&off).zip(&valid) {
-            if *v {
-                *xi += *o;
+        h
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid(n: usize) -> Mesh {
+        let mut p = Vec::new();
+        let mut t = Vec::new();
+        for j in 0..n {
+            for i in 0..n {
+                p.push(DVec3::new(i as f64, j as f64, 0.0));
             }
         }
-        let kept = undo_folds(source, &before, &mut x);
-        if let Some(s) = stages.last_mut() {
-            s.kept_against_folds = kept;
+        for j in 0..n - 1 {
+            for i in 0..n - 1 {
+                let a = (j * n + i) as u32;
+                t.push([a, a + 1, a + n as u32 + 1]);
+                t.push([a, a + n as u32 + 1, a + n as u32]);
+            }
+        }
+        Mesh::new(p, t)
+    }
+
+    #[test]
+    fn smoothing_keeps_a_constant_offset_and_fills_gaps_with_it() {
+        let m = grid(12);
+        let s = OffsetSmoother::new(&m, &m.positions, &[], 3.0);
+        let measured: Vec<Option<f64>> = (0..m.positions.len()).map(|i| (i % 7 != 0).then_some(0.25)).collect();
+        let h = s.smooth(&measured, 200);
+        for v in h {
+            assert!((v - 0.25).abs() < 1e-6, "{v}");
         }
     }
-    Ok(Refined { positions: x, tps: last_tps, tps_positions, stages })
+
+    #[test]
+    fn smoothing_takes_out_noise_and_holds_pinned_landmarks() {
+        let m = grid(30);
+        let anchors = [Anchor { vertex: 465, target: DVec3::ZERO, given: true }];
+        let s = OffsetSmoother::new(&m, &m.positions, &anchors, 3.0);
+        // Alternating ±1 noise on a 0.5 offset: the smoothed field is near 0.5 away from the pin.
+        let measured: Vec<Option<f64>> = (0..m.positions.len()).map(|i| Some(0.5 + if (i + i / 30) % 2 == 0 { 1.0 } else { -1.0 })).collect();
+        let h = s.smooth(&measured, 300);
+        assert!(h[465].abs() < 0.01, "pinned landmark offset {}", h[465]);
+        let far: Vec<f64> = (0..m.positions.len()).filter(|&i| m.positions[i].distance(m.positions[465]) > 10.0).map(|i| h[i]).collect();
+        let worst = far.iter().map(|v| (v - 0.5).abs()).fold(0.0, f64::max);
+        assert!(worst < 0.15, "noise ±1 left ±{worst} after smoothing");
+    }
+
+    #[test]
+    fn a_flat_fit_above_a_flat_target_moves_straight_down_without_sliding() {
+        use crate::bvh::Bvh;
+        let source = grid(15);
+        let mut tgt = grid(40);
+        for p in &mut tgt.positions {
+            *p = DVec3::new(p.x * 0.4 - 0.8, p.y * 0.4 - 0.8, 0.0);
+        }
+        let bvh = Bvh::from_mesh(&tgt);
+        let face_normals = tgt.face_normals();
+        let border = vec![false; tgt.positions.len()];
+        let target = SurfaceTarget { mesh: &tgt, bvh: &bvh, face_normals: &face_normals, border: &border };
+        let fitted: Vec<DVec3> = source.positions.iter().map(|p| *p + DVec3::new(0.0, 0.0, 0.1)).collect();
+        let params = RefineParams { reject_border: false, max_distance: 0.1, projection_max_distance: 0.1, ..Default::default() };
+        let r = refine(&source, &fitted, &[], &target, &params).unwrap();
+        for (p, q) in r.positions.iter().zip(&source.positions) {
+            assert!(p.z.abs() < 1e-6, "left {} above the target", p.z);
+            assert!((p.truncate() - q.truncate()).length() < 1e-6, "slid by {}", (p.truncate() - q.truncate()).length());
+        }
+    }
 }

@@ -197,14 +197,24 @@ impl Tps {
     /// kernel (lengths): 0 interpolates. Needs at least 4 control points, not all coplanar, no
     /// two at the same place.
     pub fn fit(src: &[DVec3], dst: &[DVec3], regularization_abs: f64) -> Result<Tps> {
+        Tps::fit_weighted(src, dst, &vec![regularization_abs; src.len()])
+    }
+
+    /// [`Tps::fit`] with a λ per control point (`regularization_abs[i]`, lengths): the data
+    /// term is `Σᵢ ‖f(pᵢ) − qᵢ‖² / λᵢ`, so a point with a small λ is held close to its target
+    /// (λ = 0 interpolates it) while the others are approximated.
+    pub fn fit_weighted(src: &[DVec3], dst: &[DVec3], regularization_abs: &[f64]) -> Result<Tps> {
         let k = src.len();
+        if regularization_abs.len() != k {
+            return Err(Error::input("tps", format!("{} source points but {} regularisation weights", k, regularization_abs.len())));
+        }
         if dst.len() != k {
             return Err(Error::input("tps", format!("{} source points but {} targets", k, dst.len())));
         }
         if k < 4 {
             return Err(Error::landmarks("tps", format!("needs at least 4 control points, got {k}")));
         }
-        if src.iter().chain(dst).any(|p| !p.is_finite()) || !(regularization_abs >= 0.0) {
+        if src.iter().chain(dst).any(|p| !p.is_finite()) || !regularization_abs.iter().all(|&l| l >= 0.0 && l.is_finite()) {
             return Err(Error::input("tps", "non-finite control point or regularisation"));
         }
         check_control_points(src, "tps")?;
@@ -217,7 +227,7 @@ impl Tps {
                 s[i * n + j] = r;
                 s[j * n + i] = r;
             }
-            s[i * n + i] = -regularization_abs;
+            s[i * n + i] = -regularization_abs[i];
             s[i * n + k] = 1.0;
             s[k * n + i] = 1.0;
             for c in 0..3 {

@@ -43,6 +43,7 @@ mod gltf_write;
 mod landmarks;
 mod obj;
 mod ply;
+pub mod prior;
 #[cfg(test)]
 mod tests;
 
