@@ -24,10 +24,7 @@ pub fn usage(msg: impl Into<String>) -> anyhow::Error {
 
 /// True when both paths exist and name the same file.
 pub fn same_file(a: &Path, b: &Path) -> bool {
-    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => false,
-    }
+    fr_core::io::same_file(a, b)
 }
 
 /// Threads rayon uses (`RAYON_NUM_THREADS`, else the available parallelism).

@@ -12,6 +12,7 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 mod animate;
+mod batch;
 mod common;
 mod register;
 mod texture;
@@ -58,6 +59,9 @@ enum Command {
     /// seam-aware padding). Writes DIR/texture.png, DIR/texture_coverage.png, a textured
     /// DIR/registered.obj (+ .mtl) and DIR/registered.glb, and DIR/report.json.
     Texture(texture::TextureArgs),
+    /// Register every job of a manifest (CSV or JSONL) into OUT/<id>/, as `fr register` would;
+    /// OUT/batch.jsonl records how each job ended. Finished jobs are skipped on a rerun.
+    Batch(batch::BatchArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -101,6 +105,7 @@ fn output_locations(command: &Command) -> Vec<common::Watched> {
         Command::TrainMarkers(a) => vec![file(&a.out)],
         Command::Animate(a) => std::iter::once(file(&a.out)).chain(a.obj_frames.as_deref().map(Watched::dir)).collect(),
         Command::Retarget(a) => std::iter::once(file(&a.out)).chain(a.obj_frames.as_deref().map(Watched::dir)).collect(),
+        Command::Batch(a) => batch::watched(a),
     }
 }
 
@@ -138,6 +143,7 @@ fn main() -> ExitCode {
         Command::Animate(a) => animate::animate(&a, started),
         Command::Retarget(a) => animate::retarget(&a, started),
         Command::Texture(a) => texture::run(&a, started),
+        Command::Batch(a) => batch::run(&a, started),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

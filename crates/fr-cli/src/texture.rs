@@ -11,8 +11,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use fr_core::io;
-use fr_core::texture::{self, RgbaImage, TextureParams, TextureReport, TextureTarget};
+use fr_core::io::{self, job, output};
+use fr_core::job::TextureInput;
+use fr_core::texture::{self, RgbaImage, TextureParams};
 use fr_core::{Mesh, TextureRef};
 use serde::Serialize;
 
@@ -82,101 +83,7 @@ pub struct TextureArgs {
     pub quiet: bool,
 }
 
-/// The `texture` section of a report.
-#[derive(Debug, Serialize)]
-pub struct TextureSection {
-    /// "textured" or "skipped".
-    pub status: &'static str,
-    /// Why it was skipped.
-    pub reason: Option<String>,
-    /// The target texture image used.
-    pub target_texture: Option<String>,
-    /// Parameters used.
-    pub params: TextureParams,
-    /// Per-vertex transfer: fraction of fitted vertices whose normal line (or closest-point
-    /// fallback) hit the target.
-    pub vertex_hit_rate: Option<f64>,
-    /// Per-vertex transfer: fraction hit by the normal line alone.
-    pub vertex_line_hit_rate: Option<f64>,
-    /// Synthesis: covered texels / texels in the source's UV layout.
-    pub texel_hit_rate: Option<f64>,
-    /// Synthesis: texels covered by the scan.
-    pub texels_covered: Option<u64>,
-    /// Synthesis counts and timings (seconds).
-    pub synthesis: Option<TextureReport>,
-    /// Per-vertex transfer, seconds.
-    pub vertex_transfer_seconds: Option<f64>,
-    /// Texture step including writing its images, seconds.
-    pub seconds: f64,
-}
-
-impl TextureSection {
-    fn skipped(reason: String, params: TextureParams) -> TextureSection {
-        TextureSection {
-            status: "skipped",
-            reason: Some(reason),
-            target_texture: None,
-            params,
-            vertex_hit_rate: None,
-            vertex_line_hit_rate: None,
-            texel_hit_rate: None,
-            texels_covered: None,
-            synthesis: None,
-            vertex_transfer_seconds: None,
-            seconds: 0.0,
-        }
-    }
-}
-
-/// The target's texture, loaded up front.
-pub enum Prepared {
-    /// Image loaded; `name` says where from.
-    Ready { image: RgbaImage, name: String },
-    /// Missing or unreadable, and the user allowed it: the reason.
-    Skipped(String),
-}
-
-/// Checks that `target` (read from `tgt`) can give a texture and loads its image. A target
-/// without texture coordinates is always an error; a missing/unreadable image is an error unless
-/// `allow_missing`.
-pub fn prepare(target: &Mesh, tgt: &Path, allow_missing: bool) -> Result<Prepared> {
-    TextureTarget::new(target, &tgt.display().to_string())?;
-    let loaded = match &target.texture {
-        None => Err(anyhow::Error::new(fr_core::Error::input(
-            tgt.display().to_string(),
-            "the target has no texture image (no map_Kd in its MTL, or no base-colour texture in the glTF)",
-        ))),
-        Some(t) => {
-            let name = match t {
-                TextureRef::File(p) => p.display().to_string(),
-                TextureRef::Embedded { mime, .. } => format!("{} (embedded {mime})", tgt.display()),
-            };
-            io::load_texture(t, &io::Limits::default()).with_context(|| format!("texture of {}", tgt.display())).map(|img| Prepared::Ready { image: img, name })
-        }
-    };
-    match loaded {
-        Ok(p) => Ok(p),
-        Err(e) if allow_missing => Ok(Prepared::Skipped(one_line(&e))),
-        Err(e) => Err(e),
-    }
-}
-
-fn one_line(e: &anyhow::Error) -> String {
-    let mut out = String::new();
-    for c in e.chain() {
-        let s = c.to_string();
-        if !out.contains(&s) {
-            if !out.is_empty() {
-                out.push_str(": ");
-            }
-            out.push_str(&s);
-        }
-    }
-    out
-}
-
-/// File names written by the texture step.
-pub const TEXTURE_OUTPUTS: [&str; 3] = ["registered.mtl", "texture.png", "texture_coverage.png"];
+pub use fr_core::job::TextureSection;
 
 /// Synthesizes the texture of `fitted` from `target` and writes texture.png,
 /// texture_coverage.png, registered.obj (+ registered.mtl) and registered.glb into `out`.
@@ -193,29 +100,10 @@ pub fn synthesize_and_write(
     params: &TextureParams,
 ) -> Result<TextureSection> {
     let t0 = Instant::now();
-    let tt = TextureTarget::new(target, &tgt.display().to_string())?;
-    let vertex = texture::transfer_vertex_uvs(fitted, &tt, &params.cast)?;
-    let synth = texture::synthesize_texture(fitted, &tt, image, fallback, params)?;
-    let png = out.join("texture.png");
-    io::save_png(&png, &synth.image)?;
-    io::save_png(out.join("texture_coverage.png"), &synth.coverage)?;
-    let bytes = std::fs::read(&png).with_context(|| format!("cannot read back {}", png.display()))?;
-    let material = io::ObjMaterial { name: "fitted_face".into(), texture_file: Some("texture.png".into()) };
-    io::write_obj(out.join("registered.obj"), fitted, Some(&material))?;
-    io::write_glb(out.join("registered.glb"), fitted, &io::GlbOptions { texture_png: Some(bytes), ..Default::default() })?;
-    Ok(TextureSection {
-        status: "textured",
-        reason: None,
-        target_texture: Some(image_name.to_string()),
-        params: params.clone(),
-        vertex_hit_rate: Some(vertex.hit_rate),
-        vertex_line_hit_rate: Some(vertex.line_hit_rate),
-        texel_hit_rate: Some(synth.report.texel_hit_rate),
-        texels_covered: Some(synth.report.covered_texels),
-        synthesis: Some(synth.report),
-        vertex_transfer_seconds: Some(vertex.seconds),
-        seconds: t0.elapsed().as_secs_f64(),
-    })
+    let (mut section, synth) = fr_core::job::texture_fitted(fitted, target, &tgt.display().to_string(), image, image_name, fallback, params)?;
+    output::write_fitted(out, fitted, Some(&output::TextureImages { texture: synth.image, coverage: synth.coverage }))?;
+    section.seconds = t0.elapsed().as_secs_f64();
+    Ok(section)
 }
 
 /// A skipped texture step: the report section (and the warning line unless `quiet`).
@@ -305,18 +193,17 @@ pub fn run(args: &TextureArgs, started: Instant) -> Result<()> {
         Some(p) => Some(io::load_texture(&TextureRef::File(p.clone()), &limits)?),
         None => None,
     };
-    let prepared = prepare(&target, &args.tgt, args.allow_missing_texture)?;
+    let prepared = job::prepare_texture(&target, &args.tgt, args.allow_missing_texture, || fallback)?;
     let read_seconds = t_read.elapsed().as_secs_f64();
 
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create the output folder {}", args.out.display()))?;
     let (section, outputs): (TextureSection, Vec<&str>) = match &prepared {
-        Prepared::Ready { image, name } => {
+        TextureInput::Ready { image, name, fallback } => {
             let s = synthesize_and_write(&args.out, &fitted, &target, &args.tgt, image, name, fallback.as_ref(), &params)?;
             (s, OUTPUTS.to_vec())
         }
-        Prepared::Skipped(reason) => {
-            io::write_obj(args.out.join("registered.obj"), &fitted, None)?;
-            io::write_glb(args.out.join("registered.glb"), &fitted, &io::GlbOptions::default())?;
+        TextureInput::Skipped(reason) => {
+            output::write_fitted(&args.out, &fitted, None)?;
             (skipped(reason.clone(), params.clone(), args.quiet), vec!["registered.obj", "registered.glb", "report.json"])
         }
     };

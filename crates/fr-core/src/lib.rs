@@ -35,6 +35,7 @@ pub mod clean;
 pub mod error;
 pub mod icp;
 pub mod io;
+pub mod job;
 pub mod landmarks;
 pub mod lu;
 pub mod mesh;

@@ -76,12 +76,17 @@ fn check_names<'a>(path: &Path, names: impl Iterator<Item = &'a str>) -> Result<
 /// `vertex_indices` list (names `ibug_NN`).
 pub fn read_source_landmarks(path: impl AsRef<Path>) -> Result<Vec<SourceLandmark>> {
     let path = path.as_ref();
-    let v = read_json_value(path)?;
+    source_landmarks_from_json(&read_json_value(path)?, path)
+}
+
+/// Source landmarks from the JSON of a landmark file (as [`read_source_landmarks`] reads it);
+/// `path` names it in errors.
+pub fn source_landmarks_from_json(v: &serde_json::Value, path: &Path) -> Result<Vec<SourceLandmark>> {
     let out: Vec<SourceLandmark> = if let Some(list) = v.get("landmarks") {
         entries(path, list)?
     } else if let Some(vi) = v.get("vertex_indices") {
         let arr = vi.as_array().ok_or_else(|| Error::parse(path, Some("vertex_indices".into()), "expected an array of vertex ids"))?;
-        let names = ibug_names(path, &v, arr.len())?;
+        let names = ibug_names(path, v, arr.len())?;
         arr.iter()
             .zip(names)
             .enumerate()
@@ -104,12 +109,17 @@ pub fn read_source_landmarks(path: impl AsRef<Path>) -> Result<Vec<SourceLandmar
 /// iBUG `points` list (names `ibug_NN`).
 pub fn read_target_landmarks(path: impl AsRef<Path>) -> Result<Vec<TargetLandmark>> {
     let path = path.as_ref();
-    let v = read_json_value(path)?;
+    target_landmarks_from_json(&read_json_value(path)?, path)
+}
+
+/// Target landmarks from the JSON of a landmark file (as [`read_target_landmarks`] reads it);
+/// `path` names it in errors.
+pub fn target_landmarks_from_json(v: &serde_json::Value, path: &Path) -> Result<Vec<TargetLandmark>> {
     let out: Vec<TargetLandmark> = if let Some(list) = v.get("landmarks") {
         entries(path, list)?
     } else if let Some(pts) = v.get("points") {
         let arr = pts.as_array().ok_or_else(|| Error::parse(path, Some("points".into()), "expected an array of [x, y, z]"))?;
-        let names = ibug_names(path, &v, arr.len())?;
+        let names = ibug_names(path, v, arr.len())?;
         arr.iter()
             .zip(names)
             .enumerate()

@@ -9,6 +9,8 @@
 //! | textures | [`load_texture`] | [`save_png`] |
 //! | reports, parameters | [`read_json`], [`read_register_params`] | [`write_json`] |
 //! | anything | | [`write_atomic`] |
+//! | a registration's output folder | [`output::read_register_folder`] | [`output::write_register_files`], [`output::write_report`] |
+//! | a registration job's inputs | [`job::read_job_inputs`] | [`job::write_job_folder`] |
 //!
 //! Principles:
 //! - **No panics on any input.** Every count a file announces is checked against [`Limits`]
@@ -38,10 +40,13 @@ use crate::mesh::{Mesh, TextureRef};
 use crate::{Error, Result};
 
 mod animation;
+pub mod batch;
 mod gltf_read;
 mod gltf_write;
+pub mod job;
 mod landmarks;
 mod obj;
+pub mod output;
 mod ply;
 #[cfg(test)]
 mod tests;
@@ -52,7 +57,9 @@ pub use animation::{
 };
 pub use gltf_read::{MorphAnimation, MorphSet, read_glb_morph_targets, read_glb_morph_targets_default, read_shape_basis};
 pub use gltf_write::{GlbOptions, write_glb};
-pub use landmarks::{read_source_landmarks, read_target_landmarks, write_source_landmarks, write_target_landmarks};
+pub use landmarks::{
+    read_source_landmarks, read_target_landmarks, source_landmarks_from_json, target_landmarks_from_json, write_source_landmarks, write_target_landmarks,
+};
 pub use obj::{ObjMaterial, write_mtl, write_obj};
 
 /// Size limits applied by every reader, so a hostile or broken file fails fast with
@@ -220,9 +227,22 @@ pub fn load_texture_default(texture: &TextureRef) -> Result<image::RgbaImage> {
 /// Encodes `image` as PNG and writes it atomically.
 pub fn save_png(path: impl AsRef<Path>, image: &image::RgbaImage) -> Result<()> {
     let path = path.as_ref();
+    write_atomic(path, &png_bytes(image, path)?)
+}
+
+/// `image` encoded as PNG (`path` names it in errors).
+pub(crate) fn png_bytes(image: &image::RgbaImage, path: &Path) -> Result<Vec<u8>> {
     let mut buf = Vec::new();
     image.write_to(&mut std::io::Cursor::new(&mut buf), image::ImageFormat::Png).map_err(|e| Error::input(display(path), format!("cannot encode PNG: {e}")))?;
-    write_atomic(path, &buf)
+    Ok(buf)
+}
+
+/// True when both paths exist and name the same file.
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    match (fs::canonicalize(a), fs::canonicalize(b)) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
