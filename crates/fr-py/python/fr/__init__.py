@@ -1,0 +1,232 @@
+"""fr — face registration from Python.
+
+Fit a clean, animated source face mesh onto a scanned target face, as the ``fr`` command line
+does, with numpy arrays in and out::
+
+    import fr
+    reg = fr.register("assets/ict_face/ict_face_neutral.obj",
+                      "assets/lee_perry_smith/lee_perry_smith.obj",
+                      "assets/ict_face/landmarks.json")
+    print(reg.report["surface_error"])   # the registration's surface error (relative to the scan's diagonal)
+    reg.save("out/lee")                  # exactly what `fr register --out out/lee` writes
+
+Meshes are file paths or :class:`Mesh` objects built from numpy arrays; landmarks are a path, the
+JSON of a landmark file as a dict, or ``{name: vertex_id}`` (source) / ``{name: [x, y, z]}``
+(target). Errors are :class:`BadInputError` (bad input: ``.kind``, ``.file`` and the one-line
+message of the CLI's ``--json`` error) or :class:`FrError` (runtime failure). The work runs with
+the GIL released. Batches: :mod:`fr.distributed` (Ray) and ``python -m fr.batch``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any, Mapping, Optional, Union
+
+import numpy as np
+
+from . import _fr
+from ._fr import BadInputError, FrError, Mesh
+
+__all__ = ["register", "texture", "retarget", "Mesh", "Registration", "Texture", "Retargeted", "Report", "BadInputError", "FrError"]
+__version__ = _fr.VERSION
+
+PathLike = Union[str, "os.PathLike[str]"]
+MeshLike = Union[PathLike, Mesh]
+
+
+def _path_or(x: Any) -> Any:
+    """A path-like as str; anything else unchanged (the native side checks it)."""
+    return os.fspath(x) if isinstance(x, os.PathLike) else x
+
+
+class Report(dict):
+    """``report.json`` as a dict (equal to ``json.load`` of the saved file).
+
+    Keys of its ``registration`` section (the pipeline's report) can also be read at the top
+    level: ``report["surface_error"]`` is ``report["registration"]["surface_error"]``.
+    """
+
+    def __missing__(self, key: str) -> Any:
+        reg = dict.get(self, "registration")
+        if isinstance(reg, dict) and key in reg:
+            return reg[key]
+        raise KeyError(key)
+
+
+class Registration:
+    """The result of :func:`register`.
+
+    Attributes:
+        vertices: the fitted source's vertices, float64 (N, 3) (the source's vertex order).
+        faces: the source's triangles, int64 (M, 3).
+        landmarks: ``{name: [x, y, z]}``, one target landmark per source landmark.
+        report: the dict ``report.json`` holds (:class:`Report`).
+        texture: the synthesized texture, uint8 (H, W, 4), or None without ``texture=True``.
+        mesh: the fitted model as an :class:`Mesh` (faces, UVs, texture).
+    """
+
+    def __init__(self, native: Any):
+        self._native = native
+        self.report = Report(json.loads(native.report_json))
+        lms = json.loads(native.landmarks_json)["landmarks"]
+        self.landmarks = {l["name"]: l["position"] for l in lms}
+
+    @property
+    def vertices(self) -> np.ndarray:
+        return self._native.vertices
+
+    @property
+    def faces(self) -> np.ndarray:
+        return self._native.mesh.faces
+
+    @property
+    def mesh(self) -> Mesh:
+        return self._native.mesh
+
+    @property
+    def texture(self) -> Optional[np.ndarray]:
+        return self._native.texture
+
+    def save(self, dir: PathLike) -> None:
+        """Writes exactly the folder ``fr register --out DIR`` writes (registered.obj,
+        registered.glb, landmarks_target.json, report.json; with the texture also
+        registered.mtl, texture.png, texture_coverage.png). Each file is written atomically."""
+        self._native.save(os.fspath(dir))
+
+
+def register(
+    src: MeshLike,
+    tgt: MeshLike,
+    src_landmarks: Union[PathLike, Mapping[str, Any]],
+    *,
+    tgt_landmarks: Union[None, PathLike, Mapping[str, Any]] = None,
+    params: Optional[Mapping[str, Any]] = None,
+    mode: str = "refined",
+    texture: bool = False,
+    texture_size: int = 2048,
+    texture_padding: int = 16,
+    allow_missing_texture: bool = False,
+) -> Registration:
+    """Fits the source face ``src`` onto the scan ``tgt`` (``fr register``).
+
+    Args:
+        src: the clean source face: a mesh file (.obj, .glb/.gltf, .ply) or an :class:`Mesh`.
+        tgt: the target scan, in any unit, position and orientation (file or :class:`Mesh`).
+        src_landmarks: source landmarks: a file, its JSON as a dict, or ``{name: vertex_id}``.
+        tgt_landmarks: known target landmark positions (file, dict, or ``{name: [x, y, z]}``);
+            without them the alignment and every landmark are found automatically.
+        params: pipeline parameters, the JSON of ``--config`` as a dict (any subset of
+            fr-core's ``RegisterParams``; unknown fields are refused). ``mode`` wins over its
+            ``"mode"``.
+        mode: ``"refined"`` (default) or ``"seed"`` (landmarks + TPS only).
+        texture: also transfer the scan's texture into the source's UV layout.
+        texture_size, texture_padding, allow_missing_texture: as ``--texture-size``,
+            ``--texture-padding``, ``--allow-missing-texture``.
+
+    Returns:
+        A :class:`Registration`; with file inputs its outputs are bit-identical to the CLI's.
+        Nothing is written until :meth:`Registration.save` (its report's ``write_seconds``
+        is 0).
+
+    Raises:
+        BadInputError: a bad file or argument (the message names it).
+        FrError: a runtime failure.
+    """
+    native = _fr.register(
+        _path_or(src),
+        _path_or(tgt),
+        _path_or(src_landmarks),
+        _path_or(tgt_landmarks),
+        dict(params) if params is not None else None,
+        mode,
+        texture,
+        texture_size,
+        texture_padding,
+        allow_missing_texture,
+    )
+    return Registration(native)
+
+
+class Texture:
+    """The result of :func:`texture`: ``.texture`` and ``.coverage`` (uint8 (H, W, 4), None when
+    skipped), ``.report`` (the report's ``texture`` section), ``.mesh``, ``.save(dir)``."""
+
+    def __init__(self, native: Any):
+        self._native = native
+        self.report = json.loads(native.report_json)
+
+    @property
+    def texture(self) -> Optional[np.ndarray]:
+        return self._native.texture
+
+    @property
+    def coverage(self) -> Optional[np.ndarray]:
+        return self._native.coverage
+
+    @property
+    def mesh(self) -> Mesh:
+        return self._native.mesh
+
+    def save(self, dir: PathLike) -> None:
+        """Writes texture.png, texture_coverage.png, registered.obj (+ .mtl), registered.glb and
+        report.json into ``dir``, as ``fr texture --out DIR`` does."""
+        self._native.save(os.fspath(dir))
+
+
+def texture(
+    registered: Union[MeshLike, Registration],
+    tgt: MeshLike,
+    *,
+    size: int = 2048,
+    padding: int = 16,
+    params: Optional[Mapping[str, Any]] = None,
+    allow_missing: bool = False,
+) -> Texture:
+    """Transfers the scan's texture onto a fitted model (``fr texture``).
+
+    Args:
+        registered: the fitted model: a :class:`Registration`, an :class:`Mesh` with the source's
+            UVs, a mesh file, or a folder written by ``fr register``.
+        tgt: the scan with texture coordinates and a texture (a file with its image, or an
+            :class:`Mesh` with ``texture``).
+        size, padding: texture size and island padding, pixels.
+        params: any subset of fr-core's ``TextureParams`` as a dict.
+        allow_missing: a missing or unreadable scan texture skips the step instead of failing.
+    """
+    if isinstance(registered, Registration):
+        registered = registered.mesh
+    native = _fr.texture(_path_or(registered), _path_or(tgt), size, padding, dict(params) if params is not None else None, allow_missing)
+    return Texture(native)
+
+
+class Retargeted:
+    """The result of :func:`retarget`: ``.deltas`` (float64 (T, N, 3), per-vertex displacements on
+    the registered model), ``.names``, ``.report`` and ``.save(path)`` (a GLB, as ``fr retarget``)."""
+
+    def __init__(self, native: Any):
+        self._native = native
+        self.report = json.loads(native.report_json)
+        self.names = list(native.names)
+
+    @property
+    def deltas(self) -> np.ndarray:
+        return self._native.deltas
+
+    def save(self, path: PathLike) -> None:
+        """Writes the registered model with one morph target per field (and the animation) as GLB."""
+        self._native.save(os.fspath(path))
+
+
+def retarget(src: MeshLike, registered: Union[MeshLike, Registration], anim: Union[PathLike, np.ndarray], *, scale: str = "jacobian") -> Retargeted:
+    """Replays the source's animation on the registered model (``fr retarget``).
+
+    Args:
+        src: the source (rest) mesh the animation is defined on.
+        registered: the fitted model (a :class:`Registration`, an :class:`Mesh` or a file).
+        anim: a GLB with morph targets on the source's vertices, or float64 displacements (T, N, 3).
+        scale: ``"jacobian"`` (displacements mapped by the registration's Jacobian) or ``"none"``.
+    """
+    if isinstance(registered, Registration):
+        registered = registered.mesh
+    return Retargeted(_fr.retarget(_path_or(src), _path_or(registered), _path_or(anim), scale))

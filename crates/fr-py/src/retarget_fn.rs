@@ -1,0 +1,100 @@
+//! `fr.retarget`: the source's animation replayed on the registered model (`fr retarget`).
+
+use std::path::PathBuf;
+
+use fr_core::animation::{self, RetargetParams, RetargetReport, ScaleMode};
+use fr_core::io::{self, GlbOptions, MorphAnimation};
+use glam::DVec3;
+use numpy::PyArray3;
+use numpy::ndarray::Array3;
+use numpy::IntoPyArray;
+use pyo3::prelude::*;
+
+use crate::{bad, check_array, load_mesh, mesh_arg, raise};
+
+/// The result of `fr.retarget`.
+#[pyclass(module = "fr._fr", frozen)]
+pub struct Retargeted {
+    fitted: fr_core::Mesh,
+    names: Vec<String>,
+    fields: Vec<Vec<DVec3>>,
+    animation: Option<MorphAnimation>,
+    report: RetargetReport,
+}
+
+#[pymethods]
+impl Retargeted {
+    /// Per-vertex displacements on the registered model, float64 (T, N, 3).
+    #[getter]
+    fn deltas<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f64>> {
+        let n = self.fitted.positions.len();
+        let flat: Vec<f64> = self.fields.iter().flatten().flat_map(|d| [d.x, d.y, d.z]).collect();
+        Array3::from_shape_vec((self.fields.len(), n, 3), flat).expect("t×n×3").into_pyarray(py)
+    }
+
+    /// The morph target names.
+    #[getter]
+    fn names(&self) -> Vec<String> {
+        self.names.clone()
+    }
+
+    /// What retargeting measured, as JSON text.
+    #[getter]
+    fn report_json(&self) -> String {
+        serde_json::to_string(&self.report).unwrap_or_default()
+    }
+
+    /// Writes the registered model with one morph target per displacement field (and the
+    /// source's animation, when it had one) as GLB, as `fr retarget --out` does.
+    fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
+        py.detach(|| -> fr_core::Result<()> {
+            let texture_png = io::read_texture_png(self.fitted.texture.as_ref(), &io::Limits::default())?;
+            let morph_targets = self.names.iter().cloned().zip(self.fields.iter().cloned()).collect();
+            let options = GlbOptions { texture_png, morph_targets, animation: self.animation.clone(), name: Some("retargeted".into()) };
+            io::write_glb(&path, &self.fitted, &options)
+        })
+        .map_err(|e| raise(py, &e))
+    }
+}
+
+/// `fr.retarget`: see `python/fr/__init__.py`.
+#[pyfunction]
+#[pyo3(signature = (src, registered, anim, scale="jacobian"))]
+pub fn retarget<'py>(py: Python<'py>, src: &Bound<'py, PyAny>, registered: &Bound<'py, PyAny>, anim: &Bound<'py, PyAny>, scale: &str) -> PyResult<Retargeted> {
+    let src = mesh_arg(py, src, "src")?;
+    let fitted = mesh_arg(py, registered, "registered")?;
+    let scale = match scale {
+        "jacobian" => ScaleMode::Jacobian,
+        "none" => ScaleMode::None,
+        other => return Err(bad(py, "scale", format!("`{other}`: expected \"jacobian\" or \"none\""))),
+    };
+    let frames: Result<PathBuf, Vec<Vec<DVec3>>> = match anim.extract::<PathBuf>() {
+        Ok(p) => Ok(p),
+        Err(_) => {
+            let shape = check_array(py, anim, "anim", b"f", 3, Some(&[3]))?;
+            let flat: Vec<f64> = anim.call_method0("ravel")?.call_method0("tolist")?.extract()?;
+            if let Some(i) = flat.iter().position(|x| !x.is_finite()) {
+                return Err(bad(py, "anim", format!("non-finite value (NaN or infinity) in frame {}", i / (3 * shape[1].max(1)))));
+            }
+            let n = shape[1];
+            Err(flat.chunks_exact(3 * n.max(1)).map(|f| f.chunks_exact(3).map(|c| DVec3::new(c[0], c[1], c[2])).collect()).collect())
+        }
+    };
+    let done = py.detach(|| -> fr_core::Result<Retargeted> {
+        let (src, _) = load_mesh(&src)?;
+        let (fitted, _) = load_mesh(&fitted)?;
+        let (names, fields, animation) = match frames {
+            Ok(p) => {
+                let ms = io::read_glb_morph_targets_default(&p)?;
+                (ms.names, ms.deltas, ms.animation)
+            }
+            Err(fields) => ((0..fields.len()).map(|i| format!("frame_{i:04}")).collect(), fields, None),
+        };
+        let labels: Vec<String> = names.iter().map(|n| format!("anim: {n:?}")).collect();
+        animation::check_frames(&fields, &labels, src.positions.len(), "src")?;
+        let params = RetargetParams { scale, ..Default::default() };
+        let (fields, report) = animation::retarget(&src, &fitted, &fields, &params)?;
+        Ok(Retargeted { fitted, names, fields, animation, report })
+    });
+    done.map_err(|e| raise(py, &e))
+}
