@@ -4,7 +4,8 @@
 #     offscreen-render, UI and real-window tests; with them in place those tests must run
 #     (FR_REQUIRE_GPU_TESTS=1), never skip;
 #   - the Khronos glTF validator (npm), so the tests check every GLB fr writes;
-# then `cargo test --workspace`.
+# then `cargo test --workspace`, then the Python package (crates/fr-py) built once into a venv
+# under target/ (with pytest, numpy and Ray 2.60) and its pytest tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -36,3 +37,16 @@ else
   echo "test.sh: npm not found: GLB files will not be checked by the Khronos validator" >&2
 fi
 cargo test --workspace
+
+# Python: `pip install ./crates/fr-py` (the README's command) into target/py-venv, then pytest.
+if ! python3 -c "import ensurepip, venv" >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    apt-get update -q
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends python3-venv python3-pip
+  fi
+fi
+venv="$PWD/target/py-venv"
+[ -x "$venv/bin/python" ] || python3 -m venv "$venv"
+"$venv/bin/python" -m pip install -q --disable-pip-version-check pytest numpy "ray==2.60.0"
+CARGO_TARGET_DIR="$PWD/target" "$venv/bin/python" -m pip install -q --disable-pip-version-check ./crates/fr-py
+FR_BIN="$PWD/target/debug/fr" "$venv/bin/python" -m pytest -q crates/fr-py/tests

@@ -203,7 +203,8 @@ fn run_ray(args: &BatchArgs) -> Result<()> {
     if args.quiet {
         cmd.arg("--quiet");
     }
-    let status = cmd.status().with_context(|| format!("cannot run {} -m fr.batch (is the Python package installed? set FR_PYTHON)", python.to_string_lossy()))?;
+    let status =
+        cmd.status().with_context(|| format!("cannot run {} -m fr.batch (is the Python package installed? set FR_PYTHON)", python.to_string_lossy()))?;
     match status.code() {
         Some(0) => Ok(()),
         Some(2) => Err(usage(format!("{} -m fr.batch refused the arguments (see above)", python.to_string_lossy()))),

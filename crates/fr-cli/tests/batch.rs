@@ -65,7 +65,10 @@ fn a_corrupt_scan_is_recorded_and_the_other_jobs_finish_then_a_rerun_skips_them(
     let o = fr(&["batch", "--quiet", "--manifest", s(&m), "--out", s(&out)]);
     assert_eq!(o.status.code(), Some(1));
     let recs = records(&out);
-    assert_eq!((status_of(&recs, "j0"), status_of(&recs, "j1"), status_of(&recs, "bad")), (vec!["skipped".into()], vec!["skipped".into()], vec!["failed".into()]));
+    assert_eq!(
+        (status_of(&recs, "j0"), status_of(&recs, "j1"), status_of(&recs, "bad")),
+        (vec!["skipped".into()], vec!["skipped".into()], vec!["failed".into()])
+    );
     // A changed input (the landmarks file) runs the job again.
     let lm2 = dir.join("lm2.json");
     std::fs::write(&lm2, std::fs::read_to_string(&lm).unwrap() + "\n").unwrap();

@@ -221,7 +221,9 @@ fn mesh_arg(py: Python<'_>, obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Mesh
         let m = m.get();
         return Ok(MeshArg::Memory(m.mesh.clone(), m.texture.clone()));
     }
-    obj.extract::<PathBuf>().map(MeshArg::File).map_err(|_| bad(py, what, format!("expected a path or an fr.Mesh, got {}", obj.get_type().name().map(|n| n.to_string()).unwrap_or_default())))
+    obj.extract::<PathBuf>()
+        .map(MeshArg::File)
+        .map_err(|_| bad(py, what, format!("expected a path or an fr.Mesh, got {}", obj.get_type().name().map(|n| n.to_string()).unwrap_or_default())))
 }
 
 /// A landmark argument: a path, or JSON (the file's content, or `{name: value}`).

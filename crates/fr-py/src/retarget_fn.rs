@@ -5,9 +5,9 @@ use std::path::PathBuf;
 use fr_core::animation::{self, RetargetParams, RetargetReport, ScaleMode};
 use fr_core::io::{self, GlbOptions, MorphAnimation};
 use glam::DVec3;
+use numpy::IntoPyArray;
 use numpy::PyArray3;
 use numpy::ndarray::Array3;
-use numpy::IntoPyArray;
 use pyo3::prelude::*;
 
 use crate::{bad, check_array, load_mesh, mesh_arg, raise};

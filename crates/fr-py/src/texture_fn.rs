@@ -108,4 +108,3 @@ pub fn texture<'py>(
     });
     done.map_err(|e| raise(py, &e))
 }
-

@@ -20,10 +20,10 @@ use image::RgbaImage;
 use serde::{Deserialize, Serialize};
 
 use super::{GlbOptions, ObjMaterial, display, png_bytes, read_json, write_atomic, write_glb, write_json, write_obj, write_target_landmarks};
+use crate::job::TextureSection;
 use crate::landmarks::TargetLandmark;
 use crate::mesh::Mesh;
 use crate::pipeline::RegisterReport;
-use crate::job::TextureSection;
 use crate::{Error, Result};
 
 /// The fitted model, OBJ.
