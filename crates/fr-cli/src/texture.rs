@@ -101,7 +101,7 @@ pub fn synthesize_and_write(
 ) -> Result<TextureSection> {
     let t0 = Instant::now();
     let (mut section, synth) = fr_core::job::texture_fitted(fitted, target, &tgt.display().to_string(), image, image_name, fallback, params)?;
-    output::write_fitted(out, fitted, Some(&output::TextureImages { texture: synth.image, coverage: synth.coverage }))?;
+    output::write_fitted(out, fitted, Some(output::TextureImages { texture: &synth.image, coverage: &synth.coverage }))?;
     section.seconds = t0.elapsed().as_secs_f64();
     Ok(section)
 }

@@ -42,13 +42,25 @@ fn bad(py: Python<'_>, what: &str, message: impl std::fmt::Display) -> PyErr {
 
 /// A numpy array argument: checked dtype (`kind` letters, item size), shape (`cols` = width of
 /// the last axis, `None` any) and C-contiguity; returns its shape.
-fn check_array<'py>(py: Python<'py>, obj: &Bound<'py, PyAny>, what: &str, kinds: &[u8], ndim: usize, cols: Option<&[usize]>) -> PyResult<Vec<usize>> {
+pub(crate) fn check_array<'py>(
+    py: Python<'py>,
+    obj: &Bound<'py, PyAny>,
+    what: &str,
+    dtype: Dtype,
+    ndim: usize,
+    cols: Option<&[usize]>,
+) -> PyResult<Vec<usize>> {
     let Ok(a) = obj.cast::<PyUntypedArray>() else {
         return Err(bad(py, what, format!("expected a numpy array, got {}", obj.get_type().name()?)));
     };
     let dt = a.dtype();
-    if !kinds.contains(&dt.kind()) {
-        return Err(bad(py, what, format!("wrong dtype {} (expected {})", dt.str()?, dtype_names(kinds))));
+    let ok = match dtype {
+        Dtype::F64 => dt.kind() == b'f' && dt.itemsize() == 8,
+        Dtype::U8 => dt.kind() == b'u' && dt.itemsize() == 1,
+        Dtype::Int => matches!(dt.kind(), b'i' | b'u'),
+    };
+    if !ok {
+        return Err(bad(py, what, format!("wrong dtype {} (expected {})", dt.str()?, dtype.name())));
     }
     let shape = a.shape().to_vec();
     let last_ok = cols.is_none_or(|c| shape.last().is_some_and(|l| c.contains(l)));
@@ -66,17 +78,28 @@ fn check_array<'py>(py: Python<'py>, obj: &Bound<'py, PyAny>, what: &str, kinds:
     Ok(shape)
 }
 
-fn dtype_names(kinds: &[u8]) -> &'static str {
-    match kinds {
-        b"f" => "float64",
-        b"u" => "uint8",
-        _ => "an integer dtype",
+/// The dtypes array arguments take.
+#[derive(Clone, Copy)]
+pub(crate) enum Dtype {
+    F64,
+    U8,
+    /// Any integer dtype.
+    Int,
+}
+
+impl Dtype {
+    fn name(self) -> &'static str {
+        match self {
+            Dtype::F64 => "float64",
+            Dtype::U8 => "uint8",
+            Dtype::Int => "an integer dtype",
+        }
     }
 }
 
 /// A checked float64 array's values.
 fn f64_values<'py>(py: Python<'py>, obj: &Bound<'py, PyAny>, what: &str, cols: usize) -> PyResult<Vec<f64>> {
-    check_array(py, obj, what, b"f", 2, Some(&[cols]))?;
+    check_array(py, obj, what, Dtype::F64, 2, Some(&[cols]))?;
     let arr = obj.cast::<PyArray2<f64>>().map_err(|_| bad(py, what, "wrong dtype (expected float64)"))?;
     let ro = arr.readonly();
     let v = ro.as_slice().map_err(|e| bad(py, what, e))?.to_vec();
@@ -88,9 +111,12 @@ fn f64_values<'py>(py: Python<'py>, obj: &Bound<'py, PyAny>, what: &str, cols: u
 
 /// A checked integer (N, 3) index array: every id in `0..limit`.
 fn index_triples<'py>(py: Python<'py>, obj: &Bound<'py, PyAny>, what: &str, limit: usize) -> PyResult<Vec<[u32; 3]>> {
-    check_array(py, obj, what, b"iu", 2, Some(&[3]))?;
-    let np = py.import("numpy")?;
-    let ids: Vec<i64> = np.call_method1("ravel", (obj.call_method1("astype", ("int64",))?,))?.call_method0("tolist")?.extract()?;
+    check_array(py, obj, what, Dtype::Int, 2, Some(&[3]))?;
+    // Any integer dtype, as int64 (a no-op for int64; uint64 ids past i64 wrap negative and are refused).
+    let as_i64 = obj.call_method1("astype", ("int64",))?;
+    let arr = as_i64.cast::<PyArray2<i64>>().map_err(|_| bad(py, what, "cannot read as int64"))?;
+    let ro = arr.readonly();
+    let ids = ro.as_slice().map_err(|e| bad(py, what, e))?;
     if let Some(i) = ids.iter().position(|&x| x < 0 || x as u64 >= limit as u64) {
         return Err(bad(py, what, format!("id {} out of range at row {} (must be 0..{limit})", ids[i], i / 3)));
     }
@@ -99,7 +125,7 @@ fn index_triples<'py>(py: Python<'py>, obj: &Bound<'py, PyAny>, what: &str, limi
 
 /// A checked uint8 (H, W, 3|4) image as RGBA.
 fn image_of<'py>(py: Python<'py>, obj: &Bound<'py, PyAny>, what: &str) -> PyResult<image::RgbaImage> {
-    let shape = check_array(py, obj, what, b"u", 3, Some(&[3, 4]))?;
+    let shape = check_array(py, obj, what, Dtype::U8, 3, Some(&[3, 4]))?;
     let arr = obj.cast::<PyArray3<u8>>().map_err(|_| bad(py, what, "wrong dtype (expected uint8)"))?;
     let ro = arr.readonly();
     let px = ro.as_slice().map_err(|e| bad(py, what, e))?;
@@ -315,9 +341,7 @@ impl Registration {
     /// Writes the folder `fr register --out DIR` writes.
     fn save(&self, py: Python<'_>, dir: PathBuf) -> PyResult<()> {
         py.detach(|| -> fr_core::Result<()> {
-            let images = self.result.images.as_ref().map(|s| output::TextureImages { texture: s.image.clone(), coverage: s.coverage.clone() });
-            let reg = &self.result.registration;
-            output::write_register_files(&dir, &reg.fitted, &reg.target_landmarks, images.as_ref())?;
+            job::write_job_files(&dir, &self.result)?;
             io::write_atomic(dir.join(output::REPORT), &self.report_json)
         })
         .map_err(|e| raise(py, &e))
@@ -453,25 +477,8 @@ fn texture_input(
 fn report_bytes(result: &JobResult, files: &job::RegisterFiles, threads: usize, read_seconds: f64, started: Instant) -> fr_core::Result<Vec<u8>> {
     let run = output::RunInfo::new("register", files.arguments(), threads);
     let inputs = files.report_inputs();
-    let mut outputs: Vec<String> = output::REGISTER_OUTPUTS.iter().map(|s| s.to_string()).collect();
-    if result.images.is_some() {
-        outputs.extend(output::TEXTURE_OUTPUTS.iter().map(|s| s.to_string()));
-    }
-    let report = output::RegisterReportFile {
-        run: &run,
-        inputs: &inputs,
-        outputs,
-        total_seconds: started.elapsed().as_secs_f64(),
-        read_seconds,
-        register_seconds: result.register_seconds,
-        write_seconds: 0.0,
-        registration: &result.registration.report,
-        texture: result.texture.as_ref(),
-        input_hash: None,
-    };
-    let mut bytes = serde_json::to_vec_pretty(&report).map_err(|e| fr_core::Error::input("report", e.to_string()))?;
-    bytes.push(b'\n');
-    Ok(bytes)
+    let timings = job::ReportTimings { total: started.elapsed().as_secs_f64(), read: read_seconds, write: 0.0 };
+    io::json_bytes(&job::job_report(result, &run, &inputs, timings, None), Path::new(output::REPORT))
 }
 
 /// `fr.read_manifest`: the jobs of a manifest as (id, equivalent `fr register` arguments).

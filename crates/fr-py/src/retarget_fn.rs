@@ -5,12 +5,12 @@ use std::path::PathBuf;
 use fr_core::animation::{self, RetargetParams, RetargetReport, ScaleMode};
 use fr_core::io::{self, GlbOptions, MorphAnimation};
 use glam::DVec3;
-use numpy::IntoPyArray;
 use numpy::PyArray3;
 use numpy::ndarray::Array3;
+use numpy::{IntoPyArray, PyArrayMethods};
 use pyo3::prelude::*;
 
-use crate::{bad, check_array, load_mesh, mesh_arg, raise};
+use crate::{Dtype, bad, check_array, load_mesh, mesh_arg, raise};
 
 /// The result of `fr.retarget`.
 #[pyclass(module = "fr._fr", frozen)]
@@ -71,8 +71,10 @@ pub fn retarget<'py>(py: Python<'py>, src: &Bound<'py, PyAny>, registered: &Boun
     let frames: Result<PathBuf, Vec<Vec<DVec3>>> = match anim.extract::<PathBuf>() {
         Ok(p) => Ok(p),
         Err(_) => {
-            let shape = check_array(py, anim, "anim", b"f", 3, Some(&[3]))?;
-            let flat: Vec<f64> = anim.call_method0("ravel")?.call_method0("tolist")?.extract()?;
+            let shape = check_array(py, anim, "anim", Dtype::F64, 3, Some(&[3]))?;
+            let arr = anim.cast::<PyArray3<f64>>().map_err(|_| bad(py, "anim", "wrong dtype (expected float64)"))?;
+            let ro = arr.readonly();
+            let flat = ro.as_slice().map_err(|e| bad(py, "anim", e))?;
             if let Some(i) = flat.iter().position(|x| !x.is_finite()) {
                 return Err(bad(py, "anim", format!("non-finite value (NaN or infinity) in frame {}", i / (3 * shape[1].max(1)))));
             }

@@ -17,7 +17,8 @@ use crate::{MeshArg, PyMesh, bad, image_array, load_mesh, mesh_arg, raise};
 pub struct Textured {
     fitted: Arc<fr_core::Mesh>,
     section: TextureSection,
-    images: Option<output::TextureImages>,
+    /// The texture and its coverage image (None when skipped).
+    images: Option<(image::RgbaImage, image::RgbaImage)>,
 }
 
 #[pymethods]
@@ -25,13 +26,13 @@ impl Textured {
     /// The synthesized texture, uint8 (H, W, 4), or None when the step was skipped.
     #[getter]
     fn texture<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray3<u8>>> {
-        self.images.as_ref().map(|i| image_array(py, &i.texture))
+        self.images.as_ref().map(|i| image_array(py, &i.0))
     }
 
     /// The coverage image, uint8 (H, W, 4), or None.
     #[getter]
     fn coverage<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray3<u8>>> {
-        self.images.as_ref().map(|i| image_array(py, &i.coverage))
+        self.images.as_ref().map(|i| image_array(py, &i.1))
     }
 
     /// The report's `texture` section as JSON text.
@@ -43,7 +44,7 @@ impl Textured {
     /// The fitted model (with the source's UVs) and the texture.
     #[getter]
     fn mesh(&self) -> PyMesh {
-        PyMesh { mesh: self.fitted.clone(), texture: self.images.as_ref().map(|i| Arc::new(i.texture.clone())) }
+        PyMesh { mesh: self.fitted.clone(), texture: self.images.as_ref().map(|i| Arc::new(i.0.clone())) }
     }
 
     /// Writes texture.png, texture_coverage.png, registered.obj (+ .mtl), registered.glb and
@@ -51,7 +52,7 @@ impl Textured {
     fn save(&self, py: Python<'_>, dir: PathBuf) -> PyResult<()> {
         py.detach(|| -> fr_core::Result<()> {
             std::fs::create_dir_all(&dir).map_err(|e| fr_core::Error::io(&dir, e))?;
-            output::write_fitted(&dir, &self.fitted, self.images.as_ref())?;
+            output::write_fitted(&dir, &self.fitted, self.images.as_ref().map(|(texture, coverage)| output::TextureImages { texture, coverage }))?;
             output::write_report(&dir, &serde_json::json!({ "texture": &self.section }))
         })
         .map_err(|e| raise(py, &e))
@@ -101,7 +102,7 @@ pub fn texture<'py>(
             fr_core::job::TextureInput::Skipped(reason) => (TextureSection::skipped(reason, params), None),
             fr_core::job::TextureInput::Ready { image, name, fallback } => {
                 let (s, synth) = fr_core::job::texture_fitted(&fitted, &target, &tgt_name.display().to_string(), &image, &name, fallback.as_ref(), &params)?;
-                (s, Some(output::TextureImages { texture: synth.image, coverage: synth.coverage }))
+                (s, Some((synth.image, synth.coverage)))
             }
         };
         Ok(Textured { fitted: Arc::new(fitted), section, images })

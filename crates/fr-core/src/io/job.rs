@@ -182,8 +182,48 @@ fn target_texture(target: &Mesh, tgt: &Path) -> std::result::Result<(image::Rgba
     Ok((image, name))
 }
 
-/// Writes a job's folder into `dir`: every output file, then the report (`run` and `inputs`
-/// as given; `input_hash` for a batch job). Returns the report's total seconds.
+/// Timings a job's report gives, seconds.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ReportTimings {
+    /// The whole run.
+    pub total: f64,
+    /// Reading inputs.
+    pub read: f64,
+    /// Writing outputs.
+    pub write: f64,
+}
+
+/// The report of a job (`run` and `inputs` as given; `input_hash` for a batch job).
+pub fn job_report<'a>(
+    result: &'a JobResult,
+    run: &'a RunInfo,
+    inputs: &'a RegisterInputs,
+    t: ReportTimings,
+    input_hash: Option<&'a str>,
+) -> RegisterReportFile<'a> {
+    RegisterReportFile {
+        run,
+        inputs,
+        outputs: output::output_names(result.images.is_some()),
+        total_seconds: t.total,
+        read_seconds: t.read,
+        register_seconds: result.register_seconds,
+        write_seconds: t.write,
+        registration: &result.registration.report,
+        texture: result.texture.as_ref(),
+        input_hash,
+    }
+}
+
+/// Writes every output file of a job but the report into `dir`.
+pub fn write_job_files(dir: &Path, result: &JobResult) -> Result<()> {
+    let images = result.images.as_ref().map(|s| TextureImages { texture: &s.image, coverage: &s.coverage });
+    let reg = &result.registration;
+    output::write_register_files(dir, &reg.fitted, &reg.target_landmarks, images)
+}
+
+/// Writes a job's folder into `dir`: every output file, then the report ([`job_report`]).
+/// Returns the report's total seconds.
 pub fn write_job_folder(
     dir: &Path,
     result: &JobResult,
@@ -194,22 +234,9 @@ pub fn write_job_folder(
     input_hash: Option<&str>,
 ) -> Result<f64> {
     let t_write = Instant::now();
-    let images = result.images.as_ref().map(|s| TextureImages { texture: s.image.clone(), coverage: s.coverage.clone() });
-    let reg = &result.registration;
-    let outputs = output::write_register_files(dir, &reg.fitted, &reg.target_landmarks, images.as_ref())?;
-    let write_seconds = t_write.elapsed().as_secs_f64();
-    let report = RegisterReportFile {
-        run,
-        inputs,
-        outputs,
-        total_seconds: started.elapsed().as_secs_f64(),
-        read_seconds,
-        register_seconds: result.register_seconds,
-        write_seconds,
-        registration: &reg.report,
-        texture: result.texture.as_ref(),
-        input_hash,
-    };
-    output::write_report(dir, &report)?;
-    Ok(report.total_seconds)
+    write_job_files(dir, result)?;
+    let write = t_write.elapsed().as_secs_f64();
+    let total = started.elapsed().as_secs_f64();
+    output::write_report(dir, &job_report(result, run, inputs, ReportTimings { total, read: read_seconds, write }, input_hash))?;
+    Ok(total)
 }

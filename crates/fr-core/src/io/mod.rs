@@ -199,9 +199,15 @@ pub fn read_register_params(path: impl AsRef<Path>) -> Result<crate::pipeline::R
 /// Writes any serialisable value as pretty-printed JSON (with a final newline), atomically.
 pub fn write_json<T: Serialize + ?Sized>(path: impl AsRef<Path>, value: &T) -> Result<()> {
     let path = path.as_ref();
+    write_atomic(path, &json_bytes(value, path)?)
+}
+
+/// The bytes [`write_json`] writes: pretty-printed JSON with a final newline (`path` names the
+/// file in errors).
+pub fn json_bytes<T: Serialize + ?Sized>(value: &T, path: &Path) -> Result<Vec<u8>> {
     let mut bytes = serde_json::to_vec_pretty(value).map_err(|e| Error::input(display(path), format!("cannot serialise to JSON: {e}")))?;
     bytes.push(b'\n');
-    write_atomic(path, &bytes)
+    Ok(bytes)
 }
 
 /// Decodes a texture (PNG) into RGBA8.

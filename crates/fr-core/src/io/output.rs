@@ -112,26 +112,33 @@ pub struct RegisterReportFile<'a> {
 }
 
 /// The synthesized texture images of a textured folder.
-#[derive(Debug, Clone)]
-pub struct TextureImages {
+#[derive(Debug, Clone, Copy)]
+pub struct TextureImages<'a> {
     /// `texture.png`.
-    pub texture: RgbaImage,
+    pub texture: &'a RgbaImage,
     /// `texture_coverage.png`.
-    pub coverage: RgbaImage,
+    pub coverage: &'a RgbaImage,
+}
+
+/// The files of a registration folder, as its report's `outputs` lists them:
+/// [`REGISTER_OUTPUTS`], then [`TEXTURE_OUTPUTS`] when textured.
+pub fn output_names(textured: bool) -> Vec<String> {
+    let texture: &[&str] = if textured { &TEXTURE_OUTPUTS } else { &[] };
+    REGISTER_OUTPUTS.iter().chain(texture).map(|s| s.to_string()).collect()
 }
 
 /// Writes the fitted model into `dir`: untextured, `registered.obj` and `registered.glb`;
 /// textured, `texture.png`, `texture_coverage.png`, `registered.obj` + `registered.mtl`
 /// (`map_Kd texture.png`) and `registered.glb` (the PNG embedded). Returns the names written.
-pub fn write_fitted(dir: &Path, fitted: &Mesh, texture: Option<&TextureImages>) -> Result<Vec<&'static str>> {
+pub fn write_fitted(dir: &Path, fitted: &Mesh, texture: Option<TextureImages>) -> Result<Vec<&'static str>> {
     let Some(t) = texture else {
         write_obj(dir.join(REGISTERED_OBJ), fitted, None)?;
         write_glb(dir.join(REGISTERED_GLB), fitted, &GlbOptions::default())?;
         return Ok(vec![REGISTERED_OBJ, REGISTERED_GLB]);
     };
-    let png = png_bytes(&t.texture, &dir.join(TEXTURE_PNG))?;
+    let png = png_bytes(t.texture, &dir.join(TEXTURE_PNG))?;
     write_atomic(dir.join(TEXTURE_PNG), &png)?;
-    super::save_png(dir.join(TEXTURE_COVERAGE_PNG), &t.coverage)?;
+    super::save_png(dir.join(TEXTURE_COVERAGE_PNG), t.coverage)?;
     let material = ObjMaterial { name: "fitted_face".into(), texture_file: Some(TEXTURE_PNG.into()) };
     write_obj(dir.join(REGISTERED_OBJ), fitted, Some(&material))?;
     write_glb(dir.join(REGISTERED_GLB), fitted, &GlbOptions { texture_png: Some(png), ..Default::default() })?;
@@ -139,17 +146,11 @@ pub fn write_fitted(dir: &Path, fitted: &Mesh, texture: Option<&TextureImages>) 
 }
 
 /// Writes every file of a registration folder but the report into `dir` (created if missing):
-/// the fitted model ([`write_fitted`]) then `landmarks_target.json`. Returns the report's
-/// `outputs` list: [`REGISTER_OUTPUTS`], then [`TEXTURE_OUTPUTS`] when textured.
-pub fn write_register_files(dir: &Path, fitted: &Mesh, target_landmarks: &[TargetLandmark], texture: Option<&TextureImages>) -> Result<Vec<String>> {
+/// the fitted model ([`write_fitted`]) then `landmarks_target.json`.
+pub fn write_register_files(dir: &Path, fitted: &Mesh, target_landmarks: &[TargetLandmark], texture: Option<TextureImages>) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     write_fitted(dir, fitted, texture)?;
-    write_target_landmarks(dir.join(LANDMARKS_TARGET), target_landmarks)?;
-    let mut outputs: Vec<String> = REGISTER_OUTPUTS.iter().map(|s| s.to_string()).collect();
-    if texture.is_some() {
-        outputs.extend(TEXTURE_OUTPUTS.iter().map(|s| s.to_string()));
-    }
-    Ok(outputs)
+    write_target_landmarks(dir.join(LANDMARKS_TARGET), target_landmarks)
 }
 
 /// Writes `report.json` into `dir` (last: a folder whose report exists is complete).
