@@ -37,7 +37,7 @@ pub struct BatchArgs {
     /// Output folder: OUT/<id>/ per job, OUT/batch.jsonl, OUT/batch_report.json.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// Jobs run at the same time (they share the worker threads).
+    /// Jobs run at the same time (each on its share of the worker threads).
     #[arg(long, value_name = "N", default_value_t = 1)]
     pub jobs: usize,
     /// local: this process; ray: a Ray cluster through `python -m fr.batch` (the Python package
@@ -141,19 +141,27 @@ pub fn run(args: &BatchArgs, started: Instant) -> Result<()> {
     Ok(())
 }
 
-/// Runs `jobs` on `workers` threads; `on_record` gets each record as its job ends (on this
+/// Runs `jobs` on `workers` threads, each job on its worker's share of the worker threads;
+/// `on_record` gets each record as its job ends (on this
 /// thread). An error from `on_record` stops handing out jobs.
 fn run_jobs(jobs: &[BatchJob], out: &Path, workers: usize, mut on_record: impl FnMut(JobRecord) -> Result<()>) -> Result<()> {
     let next = AtomicUsize::new(0);
-    let threads = rayon_threads();
+    // Each worker has its own share of the threads (outputs do not depend on the count): jobs
+    // do not wait on each other's parallel sections.
+    let threads = (rayon_threads() / workers).max(1);
     let (tx, rx) = mpsc::channel::<JobRecord>();
     std::thread::scope(|s| {
         for _ in 0..workers {
             let tx = tx.clone();
             let next = &next;
             s.spawn(move || {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build();
                 while let Some(job) = jobs.get(next.fetch_add(1, Ordering::SeqCst)) {
-                    if tx.send(batch::run_job(job, out, threads)).is_err() {
+                    let record = match &pool {
+                        Ok(p) => p.install(|| batch::run_job(job, out, threads)),
+                        Err(_) => batch::run_job(job, out, rayon_threads()),
+                    };
+                    if tx.send(record).is_err() {
                         break;
                     }
                 }

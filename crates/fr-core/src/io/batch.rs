@@ -234,3 +234,48 @@ pub fn run_job(job: &BatchJob, out: &Path, threads: usize) -> JobRecord {
 pub fn job_dirs(jobs: &[BatchJob], out: &Path) -> Vec<PathBuf> {
     jobs.iter().map(|j| out.join(&j.id)).collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scratch(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("fr-core-batch-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[test]
+    fn csv_and_jsonl_manifests_give_the_same_jobs_with_paths_from_the_manifests_folder() {
+        let d = scratch("manifest");
+        std::fs::write(d.join("m.csv"), "id,src,tgt,src_landmarks,tgt_landmarks,texture\na,s.obj,t.obj,l.json,,true\nb,s.obj,sub/t.ply,l.json,tl.json,\n")
+            .unwrap();
+        let jsonl = "{\"id\":\"a\",\"src\":\"s.obj\",\"tgt\":\"t.obj\",\"src_landmarks\":\"l.json\",\"texture\":true}\n\n{\"id\":\"b\",\"src\":\"s.obj\",\"tgt\":\"sub/t.ply\",\"src_landmarks\":\"l.json\",\"tgt_landmarks\":\"tl.json\"}\n";
+        std::fs::write(d.join("m.jsonl"), jsonl).unwrap();
+        let (c, j) = (read_manifest(&d.join("m.csv")).unwrap(), read_manifest(&d.join("m.jsonl")).unwrap());
+        assert_eq!(c, j);
+        assert_eq!(c.len(), 2);
+        assert_eq!(c[1].files.tgt, d.join("sub/t.ply"));
+        assert_eq!(c[1].files.tgt_landmarks, Some(d.join("tl.json")));
+        assert_eq!((c[0].files.texture, c[1].files.texture), (Some(TextureOptions::default()), None));
+    }
+
+    #[test]
+    fn the_input_hash_changes_with_any_input_byte_and_option_only() {
+        let d = scratch("hash");
+        for (n, t) in [("s.obj", "v 0 0 0\n"), ("t.obj", "v 1 0 0\n"), ("l.json", "{}\n")] {
+            std::fs::write(d.join(n), t).unwrap();
+        }
+        std::fs::write(d.join("m.csv"), "id,src,tgt,src_landmarks\na,s.obj,t.obj,l.json\n").unwrap();
+        let job = read_manifest(&d.join("m.csv")).unwrap().remove(0);
+        let h = input_hash(&job.files).unwrap();
+        assert_eq!(h, input_hash(&job.files).unwrap());
+        assert_eq!(h.len(), 64);
+        let textured = RegisterFiles { texture: Some(TextureOptions::default()), ..job.files.clone() };
+        assert_ne!(h, input_hash(&textured).unwrap());
+        std::fs::write(d.join("t.obj"), "v 1 0 1\n").unwrap();
+        assert_ne!(h, input_hash(&job.files).unwrap());
+        assert!(!is_done(&d.join("a"), &h), "no folder, not done");
+    }
+}

@@ -22,9 +22,11 @@ from . import _fr
 __all__ = ["run"]
 
 
-def _job(manifest: str, job_id: str, out: str) -> str:
-    """One Ray task: one job (its record as JSON text). ``FR_TASK_PID_DIR`` (tests) names a
-    folder where the task notes its worker's process id while it runs."""
+def _job(manifest: str, job_id: str, out: str, threads: int) -> str:
+    """One Ray task: one job (its record as JSON text) on ``threads`` threads (set before the
+    worker's first job starts its thread pool). ``FR_TASK_PID_DIR`` (tests) names a folder where
+    the task notes its worker's process id while it runs."""
+    os.environ.setdefault("RAYON_NUM_THREADS", str(threads))
     pid_dir = os.environ.get("FR_TASK_PID_DIR")
     if pid_dir:
         with open(os.path.join(pid_dir, f"{job_id}.{os.getpid()}.pid"), "w") as f:
@@ -66,9 +68,9 @@ def run(
     os.makedirs(out, exist_ok=True)
     if not ray.is_initialized():
         ray.init(address=address, include_dashboard=False, log_to_driver=False, runtime_env=runtime_env)
-    env = {"RAYON_NUM_THREADS": str(max(1, int(num_cpus)))}
-    task = ray.remote(max_retries=max_retries, num_cpus=num_cpus, runtime_env={"env_vars": env})(_job)
-    pending = {task.remote(manifest, job_id, out): job_id for job_id, _ in jobs}
+    task = ray.remote(max_retries=max_retries, num_cpus=num_cpus)(_job)
+    threads = max(1, int(num_cpus))
+    pending = {task.remote(manifest, job_id, out, threads): job_id for job_id, _ in jobs}
     records = []
     with open(os.path.join(out, "batch.jsonl"), "w") as log:
         while pending:
