@@ -61,6 +61,13 @@ fn a_corrupt_scan_is_recorded_and_the_other_jobs_finish_then_a_rerun_skips_them(
     }
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("j0/report.json")).unwrap()).unwrap();
     assert_eq!(report["input_hash"].as_str().map(str::len), Some(64));
+    // fr-core's reader reads the folder back.
+    let back = fr_core::io::output::read_register_folder(&out.join("j0")).unwrap();
+    let lms = fr_core::io::read_source_landmarks(&lm).unwrap();
+    assert_eq!(back.fitted.positions.len(), fr_core::io::read_mesh_default(&src).unwrap().positions.len());
+    assert_eq!(back.target_landmarks.len(), lms.len());
+    assert_eq!(back.report["outputs"], report["outputs"]);
+    assert!(back.texture.is_none());
     // A rerun skips the finished jobs and retries the failed one.
     let o = fr(&["batch", "--quiet", "--manifest", s(&m), "--out", s(&out)]);
     assert_eq!(o.status.code(), Some(1));
