@@ -38,6 +38,7 @@ pub mod correspondence;
 pub mod error;
 pub mod icp;
 pub mod io;
+pub mod job;
 pub mod landmarks;
 pub mod lu;
 pub mod mesh;

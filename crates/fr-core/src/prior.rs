@@ -100,6 +100,23 @@ pub struct TransferReport {
     pub seconds: f64,
 }
 
+/// Where a transfer came from.
+#[derive(Debug, Clone, Serialize)]
+pub struct PriorOrigin {
+    /// The prior's name.
+    pub prior: String,
+    /// Number of modes.
+    pub modes: usize,
+    /// The transfer's own report (as computed when it was made, for a cached one).
+    pub transfer: TransferReport,
+    /// Read from the cache (true) or computed by this run.
+    pub cached: bool,
+    /// The cache file, if one was read or written.
+    pub cache_file: Option<String>,
+    /// Why the cache was not used or not written, if so.
+    pub cache_note: Option<String>,
+}
+
 impl FacePrior {
     /// Is `source` the template itself (same vertex count, same triangles)?
     pub fn is_template(&self, source: &Mesh) -> bool {

@@ -331,7 +331,7 @@ struct OffsetSmoother {
 }
 
 /// Weight of a given landmark's zero offset, against 1 for a measured one.
-const PIN_WEIGHT: f64 = 1e3;
+const PIN_WEIGHT: f64 = 1e4;
 
 impl OffsetSmoother {
     fn new(source: &Mesh, x: &[DVec3], anchors: &[Anchor], radius_abs: f64) -> OffsetSmoother {
@@ -438,8 +438,10 @@ mod tests {
         let s = OffsetSmoother::new(&m, &m.positions, &[], 3.0);
         let measured: Vec<Option<f64>> = (0..m.positions.len()).map(|i| (i % 7 != 0).then_some(0.25)).collect();
         let h = s.smooth(&measured, 200);
+        // The screening ε = 1e-6 α (which keeps a component without measurements well posed)
+        // pulls the field towards 0 by about ε α / w ≈ 1e-4 of it on this grid.
         for v in h {
-            assert!((v - 0.25).abs() < 1e-6, "{v}");
+            assert!((v - 0.25).abs() < 0.25e-4, "{v}");
         }
     }
 
@@ -470,7 +472,8 @@ mod tests {
         let border = vec![false; tgt.positions.len()];
         let target = SurfaceTarget { mesh: &tgt, bvh: &bvh, face_normals: &face_normals, border: &border };
         let fitted: Vec<DVec3> = source.positions.iter().map(|p| *p + DVec3::new(0.0, 0.0, 0.1)).collect();
-        let params = RefineParams { reject_border: false, max_distance: 0.1, projection_max_distance: 0.1, ..Default::default() };
+        // Surface passes only (a flat grid has no TPS: its affine part is undetermined).
+        let params = RefineParams { regularization: Vec::new(), reject_border: false, max_distance: 0.1, projection_max_distance: 0.1, ..Default::default() };
         let r = refine(&source, &fitted, &[], &target, &params).unwrap();
         for (p, q) in r.positions.iter().zip(&source.positions) {
             assert!(p.z.abs() < 1e-6, "left {} above the target", p.z);

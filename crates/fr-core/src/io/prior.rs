@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use super::{display, write_atomic};
 use crate::basis::ShapeBasis;
 use crate::landmarks::SourceLandmark;
-use crate::prior::{FacePrior, TransferParams, TransferReport};
+use crate::prior::{FacePrior, PriorOrigin, TransferParams, TransferReport};
 use crate::{Error, Mesh, Result};
 
 static BUILTIN: &[u8] = include_bytes!("../../../../assets/prior/ict_face_prior.bin");
@@ -98,29 +98,18 @@ fn parse_prior(bytes: &[u8], name: &str) -> Result<FacePrior> {
     Ok(FacePrior { name: name.to_string(), template, landmarks, basis })
 }
 
-/// Where a transfer came from.
-#[derive(Debug, Clone, Serialize)]
-pub struct PriorOrigin {
-    /// The prior's name.
-    pub prior: String,
-    /// Number of modes.
-    pub modes: usize,
-    /// The transfer's own report (as computed when it was made, for a cached one).
-    pub transfer: TransferReport,
-    /// Read from the cache (true) or computed by this run.
-    pub cached: bool,
-    /// The cache file, if one was read or written.
-    pub cache_file: Option<String>,
-    /// Why the cache was not used or not written, if so.
-    pub cache_note: Option<String>,
-}
-
 #[derive(Serialize, Deserialize)]
 struct CacheHeader {
     key: String,
     vertices: usize,
     names: Vec<String>,
     transfer: serde_json::Value,
+}
+
+/// The default cache folder: $FR_CACHE_DIR, else $XDG_CACHE_HOME/fr, else $HOME/.cache/fr.
+pub fn default_cache_dir() -> Option<PathBuf> {
+    let env = |k: &str| std::env::var_os(k).filter(|v| !v.is_empty()).map(PathBuf::from);
+    env("FR_CACHE_DIR").or_else(|| env("XDG_CACHE_HOME").map(|d| d.join("fr"))).or_else(|| env("HOME").map(|d| d.join(".cache/fr")))
 }
 
 /// The cache key of a transfer (hex FNV-1a 64 of what decides it).
