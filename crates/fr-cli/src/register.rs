@@ -231,6 +231,9 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
         texture: texture_section.as_ref(),
     };
     io::write_json(out("report.json"), &report)?;
+    for w in &reg.report.warnings {
+        eprintln!("warning: {w}");
+    }
     if !args.quiet {
         let e = &reg.report.surface_error;
         eprintln!(

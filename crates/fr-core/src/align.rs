@@ -36,7 +36,8 @@ pub struct AlignParams {
     pub coarse_points: usize,
     /// ICP iterations per hypothesis in the coarse stage. Default 6.
     pub coarse_iterations: usize,
-    /// Hypotheses kept for the fine stage. Default 3.
+    /// Distinct poses kept for the fine stage (the best pose's upside-down twin is added).
+    /// Default 3.
     pub keep: usize,
     /// Source points in the fine stage. Default 500.
     pub fine_points: usize,
@@ -55,6 +56,33 @@ pub struct AlignParams {
     /// Fraction trimmed in the fine stage, which is symmetric and drops pairs ending on either
     /// side's border (so partial scans and scans larger than the face both fit). Default 0.1.
     pub fine_trim_fraction: f64,
+    /// Largest scale accepted, as a multiple of (target diagonal / source diagonal). Default 2
+    /// (a scan cropped tighter than the face).
+    pub max_scale: f64,
+    /// Poses whose rotations differ by more than this (radians) are distinct. Default 20°.
+    pub distinct_angle: f64,
+    /// When the second-best distinct pose after the coarse stage scores at least this fraction
+    /// of the best, the search is widened: the best `widen_candidates` are turned by
+    /// `widen_angle` about 14 axes and searched again. Default 0.8.
+    pub widen_ratio: f64,
+    /// Contenders turned when widening. Default 3.
+    pub widen_candidates: usize,
+    /// Turn of the widened search (radians). Default 20°.
+    pub widen_angle: f64,
+    /// Distinct poses within this fraction of the best fine score are contenders: the face
+    /// check decides between them, and when it cannot, a warning says so. Default 0.9.
+    pub ambiguous_ratio: f64,
+    /// A contender wins the face check when its landmark shape residual is this many times
+    /// smaller than every other contender's. Default 1.5.
+    pub check_factor: f64,
+    /// Landmarks used by the face check (spread over the source's). Default 12.
+    pub check_landmarks: usize,
+    /// Region radii of the face check's landmark search (as in the landmark search). Default
+    /// [0.17, 0.11].
+    pub check_radii: Vec<f64>,
+    /// Below this fine score the alignment warns that little of the face lands on the scan.
+    /// Default 0.15.
+    pub min_score: f64,
 }
 
 impl Default for AlignParams {
@@ -72,6 +100,16 @@ impl Default for AlignParams {
             inlier_distance: 0.015,
             fine_max_distance: 0.1,
             fine_trim_fraction: 0.1,
+            max_scale: 2.0,
+            distinct_angle: 20f64.to_radians(),
+            widen_ratio: 0.8,
+            widen_candidates: 3,
+            widen_angle: 20f64.to_radians(),
+            ambiguous_ratio: 0.9,
+            check_factor: 1.5,
+            check_landmarks: 12,
+            check_radii: vec![0.17, 0.11],
+            min_score: 0.15,
         }
     }
 }
@@ -92,8 +130,20 @@ pub struct Alignment {
     pub runner_up_score: f64,
     /// The final ICP.
     pub icp: Option<IcpResult>,
-    /// Wall time of the coarse and fine stages (automatic only), seconds.
+    /// Wall time of the coarse and fine stages (automatic only; the widened search counts in
+    /// the fine stage), seconds.
     pub stage_seconds: [f64; 2],
+    /// Wall time of the face checks (automatic only), seconds.
+    pub check_seconds: f64,
+    /// Whether the search was widened because the best coarse poses scored close.
+    pub widened: bool,
+    /// The distinct poses that reached the fine stage, best score first, with their checks
+    /// (automatic only).
+    pub candidates: Vec<Candidate>,
+    /// Why the chosen pose won.
+    pub decision: String,
+    /// What the alignment could not decide (copied into the registration report's `warnings`).
+    pub warnings: Vec<String>,
 }
 
 /// Umeyama fit of landmark pairs; needs ≥ 3 pairs, not collinear.
@@ -167,115 +217,372 @@ pub struct AlignTarget<'a> {
     pub border: &'a [bool],
 }
 
+/// The source side of the automatic search: samples, normals and the frame the hypotheses use.
+struct SourceSamples {
+    coarse: Vec<DVec3>,
+    coarse_n: Vec<DVec3>,
+    fine: Vec<DVec3>,
+    fine_n: Vec<DVec3>,
+    fine_b: Vec<bool>,
+    /// Area-weighted mean normal (the face's front direction).
+    front: DVec3,
+    front_point: DVec3,
+    centroid: DVec3,
+    diag: f64,
+}
+
+impl SourceSamples {
+    fn new(source: &Mesh, params: &AlignParams) -> SourceSamples {
+        let normals = source.vertex_normals();
+        let border = source.border_vertices();
+        // Front direction of the source: the area-weighted mean normal of an open face mesh.
+        let front = source
+            .face_normals()
+            .iter()
+            .enumerate()
+            .map(|(f, n)| {
+                let [a, b, c] = source.corners(f);
+                *n * (b - a).cross(c - a).length()
+            })
+            .sum::<DVec3>()
+            .normalize_or(DVec3::Z);
+        let c = farthest_point_sample(&source.positions, params.coarse_points);
+        let f = farthest_point_sample(&source.positions, params.fine_points);
+        let at = |idx: &[u32], v: &[DVec3]| idx.iter().map(|&i| v[i as usize]).collect::<Vec<_>>();
+        SourceSamples {
+            coarse: at(&c, &source.positions),
+            coarse_n: at(&c, &normals),
+            fine: at(&f, &source.positions),
+            fine_n: at(&f, &normals),
+            fine_b: f.iter().map(|&i| border[i as usize]).collect(),
+            front,
+            front_point: *source.positions.iter().max_by(|a, b| a.dot(front).total_cmp(&b.dot(front))).unwrap_or(&DVec3::ZERO),
+            centroid: source.positions.iter().copied().sum::<DVec3>() / source.positions.len().max(1) as f64,
+            diag: source.bounds().diagonal(),
+        }
+    }
+}
+
+/// One distinct pose that reached the fine stage, and what was checked about it.
+#[derive(Debug, Clone, Serialize)]
+pub struct Candidate {
+    /// The pose after the fine ICP.
+    pub target_from_source: Similarity,
+    /// Share of the fine source sample that lands on the scan (within the inlier gate, normals
+    /// agreeing), 0–1: the ranking score.
+    pub score: f64,
+    /// Where the pose came from: "global" (the SO(3) grid), "widened" (a turn of a close
+    /// contender, tried because the best scores were close) or "upside_down" (the best pose
+    /// turned 180° about the source's front direction: the face-specific flip check).
+    pub origin: &'static str,
+    /// The face check: a few landmarks searched from this pose (`None` without source landmarks).
+    pub landmarks: Option<LandmarkCheck>,
+    /// The fine ICP.
+    pub icp: IcpResult,
+}
+
+/// How a few source landmarks, searched from a candidate pose (the regional ICP), agree with the
+/// source's own landmark configuration. Both figures are relative to the configuration's RMS
+/// radius (of the source landmarks used, scaled by the pose).
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct LandmarkCheck {
+    /// Landmarks searched (spread over the configuration).
+    pub count: usize,
+    /// RMS residual of the best similarity from the source configuration to the found one: a
+    /// face-shaped answer is small (identity and expression only), a wrong pose distorts it.
+    pub shape_residual: f64,
+    /// Median distance the search moved the landmarks from where the pose put them.
+    pub moved: f64,
+}
+
 /// Fully automatic alignment of `source` onto the target (any unit, position, orientation).
 pub fn automatic(source: &Mesh, target: &AlignTarget, params: &AlignParams) -> Result<Alignment> {
-    let target_mesh = target.mesh;
+    automatic_checked(source, &[], target, params)
+}
+
+/// [`automatic`], with the source's landmark vertices for the face check of the best candidates
+/// (empty: no landmark check).
+pub fn automatic_checked(source: &Mesh, landmarks: &[u32], target: &AlignTarget, params: &AlignParams) -> Result<Alignment> {
     if params.rotations == 0 || params.scales.is_empty() || params.keep == 0 {
         return Err(Error::input("alignment parameters", "need at least one rotation, one scale and one kept hypothesis"));
     }
-    let src_normals = source.vertex_normals();
-    let src_border = source.border_vertices();
-    let src_diag = source.bounds().diagonal();
-    let tgt_diag = target_mesh.bounds().diagonal();
-    // Front direction of the source: the area-weighted mean normal of an open face mesh.
-    let front = source
-        .face_normals()
-        .iter()
-        .enumerate()
-        .map(|(f, n)| {
-            let [a, b, c] = source.corners(f);
-            *n * (b - a).cross(c - a).length()
-        })
-        .sum::<DVec3>()
-        .normalize_or(DVec3::Z);
-    let pick = |k: usize| -> (Vec<DVec3>, Vec<DVec3>, Vec<bool>) {
-        let idx = farthest_point_sample(&source.positions, k);
-        (
-            idx.iter().map(|&i| source.positions[i as usize]).collect(),
-            idx.iter().map(|&i| src_normals[i as usize]).collect(),
-            idx.iter().map(|&i| src_border[i as usize]).collect(),
-        )
-    };
-    let (coarse, coarse_n, _) = pick(params.coarse_points);
-    let (fine, fine_n, fine_b) = pick(params.fine_points);
-    // Support points and the centroid from an even stride over the target (≤ 20 000 points).
-    let stride = target_mesh.positions.len().div_ceil(20_000).max(1);
-    let tgt_sample: Vec<DVec3> = target_mesh.positions.iter().step_by(stride).copied().collect();
-    let src_front_point = *source.positions.iter().max_by(|a, b| a.dot(front).total_cmp(&b.dot(front))).unwrap_or(&DVec3::ZERO);
-    let src_centroid = source.positions.iter().copied().sum::<DVec3>() / source.positions.len().max(1) as f64;
-    let tgt_centroid = tgt_sample.iter().copied().sum::<DVec3>() / tgt_sample.len().max(1) as f64;
-    let s0 = tgt_diag / src_diag;
-
-    let mut hyps: Vec<Similarity> = Vec::new();
-    for r in rotation_samples(params.rotations) {
-        let f = r * front;
-        let sup = *tgt_sample.iter().max_by(|a, b| a.dot(f).total_cmp(&b.dot(f))).unwrap_or(&tgt_centroid);
-        for &k in &params.scales {
-            let s = k * s0;
-            hyps.push(Similarity { rotation: r, scale: s, translation: sup - s * (r * src_front_point) });
-            hyps.push(Similarity { rotation: r, scale: s, translation: tgt_centroid - s * (r * src_centroid) });
-        }
-    }
-    let icp_target = IcpTarget { tree: target.tree, normals: Some(target.normals), border: Some(target.border) };
-    let cos_min = params.max_normal_angle.cos();
-    let coarse_icp = IcpParams {
-        max_iterations: params.coarse_iterations,
-        trim_fraction: params.trim_fraction,
-        max_normal_angle: Some(params.max_normal_angle),
-        estimate_scale: true,
-        ..Default::default()
-    };
-    let scale_ok = |t: &Similarity| t.scale > 0.25 * s0 * params.scales.iter().copied().fold(f64::INFINITY, f64::min) && t.scale < 1.5 * s0;
+    let src = SourceSamples::new(source, params);
+    let s0 = target.mesh.bounds().diagonal() / src.diag;
+    let search = Search { src: &src, target, params, s0 };
     let t0 = std::time::Instant::now();
-    let mut coarse_results: Vec<(f64, Similarity)> = hyps
-        .par_iter()
-        .map(|h| {
-            let r = icp::icp(Cloud { points: &coarse, normals: Some(&coarse_n), border: None }, icp_target, *h, &coarse_icp);
-            match r {
-                Ok(r) if scale_ok(&r.target_from_source) => {
-                    let t = r.target_from_source;
-                    (score(&t, &coarse, &coarse_n, target, params.inlier_distance * src_diag * t.scale, cos_min), t)
-                }
-                _ => (0.0, *h),
-            }
-        })
-        .collect();
-    // Best first; ties by hypothesis order (stable sort) so the result is deterministic.
-    coarse_results.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let hyps = search.hypotheses();
+    let mut pool = search.coarse(&hyps, "global");
     let t_coarse = t0.elapsed().as_secs_f64();
     let t1 = std::time::Instant::now();
-    let fine_icp = IcpParams {
-        max_iterations: params.fine_iterations,
-        max_correspondence_distance: Some(params.fine_max_distance),
-        trim_fraction: params.fine_trim_fraction,
-        symmetric: true,
-        reject_border: true,
-        ..coarse_icp
+    let close = |pool: &[(f64, Similarity, &'static str)]| {
+        let d = search.distinct(pool, 2);
+        d.len() > 1 && d[1].0 >= params.widen_ratio * d[0].0
     };
-    let mut fine_results: Vec<(f64, IcpResult)> = coarse_results
-        .iter()
-        .take(params.keep)
-        .collect::<Vec<_>>()
-        .par_iter()
-        .filter_map(|(_, t)| {
-            let r = icp::icp(Cloud { points: &fine, normals: Some(&fine_n), border: Some(&fine_b) }, icp_target, *t, &fine_icp).ok()?;
-            let tf = r.target_from_source;
-            scale_ok(&tf).then(|| (score(&tf, &fine, &fine_n, target, params.inlier_distance * src_diag * tf.scale, cos_min), r))
-        })
-        .collect();
-    fine_results.sort_by(|a, b| b.0.total_cmp(&a.0));
-    let stage_seconds = [t_coarse, t1.elapsed().as_secs_f64()];
-    let Some((best_score, best)) = fine_results.first().cloned() else {
+    let widened = close(&pool);
+    if widened {
+        let tops: Vec<Similarity> = search.distinct(&pool, params.widen_candidates).iter().map(|c| c.1).collect();
+        let turned: Vec<Similarity> = tops.iter().flat_map(|t| search.turns(t)).collect();
+        pool.extend(search.coarse(&turned, "widened"));
+        pool.sort_by(|a, b| b.0.total_cmp(&a.0));
+    }
+    let mut finalists = search.distinct(&pool, params.keep);
+    if let Some(&(_, best, _)) = finalists.first() {
+        finalists.push((0.0, search.upside_down(&best), "upside_down"));
+    }
+    let mut candidates = search.fine(&finalists);
+    let t_fine = t1.elapsed().as_secs_f64();
+    if candidates.is_empty() {
         return Err(Error::numerical("alignment", "no alignment hypothesis converged: is the target a face?"));
+    }
+    let t2 = std::time::Instant::now();
+    for c in candidates.iter_mut().take(params.keep) {
+        c.landmarks = landmark_check(source, landmarks, &c.target_from_source, target, params);
+    }
+    let t_check = t2.elapsed().as_secs_f64();
+    let (winner, decision, warnings) = decide(&mut candidates, &search, params);
+    let best = candidates[winner].clone();
+    let runner_up_score = candidates.iter().enumerate().filter(|(i, c)| *i != winner && search.different(&c.target_from_source, &best.target_from_source)).map(|(_, c)| c.score).fold(0.0, f64::max);
+    Ok(Alignment {
+        target_from_source: best.target_from_source,
+        method: "automatic",
+        hypotheses: hyps.len() + if widened { params.widen_candidates * TURN_AXES.len() } else { 0 },
+        score: best.score,
+        runner_up_score,
+        icp: Some(best.icp),
+        stage_seconds: [t_coarse, t_fine],
+        check_seconds: t_check,
+        widened,
+        candidates,
+        decision,
+        warnings,
+    })
+}
+
+/// Axes (source frame, unnormalised) the widened search turns a contender about.
+const TURN_AXES: [[f64; 3]; 14] = [
+    [1.0, 0.0, 0.0],
+    [-1.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0],
+    [0.0, -1.0, 0.0],
+    [0.0, 0.0, 1.0],
+    [0.0, 0.0, -1.0],
+    [1.0, 1.0, 1.0],
+    [1.0, 1.0, -1.0],
+    [1.0, -1.0, 1.0],
+    [1.0, -1.0, -1.0],
+    [-1.0, 1.0, 1.0],
+    [-1.0, 1.0, -1.0],
+    [-1.0, -1.0, 1.0],
+    [-1.0, -1.0, -1.0],
+];
+
+/// The automatic search's shared state.
+struct Search<'a> {
+    src: &'a SourceSamples,
+    target: &'a AlignTarget<'a>,
+    params: &'a AlignParams,
+    /// Target diagonal / source diagonal.
+    s0: f64,
+}
+
+impl Search<'_> {
+    /// The global grid: every rotation × scale, nose on the target's extreme point along the
+    /// rotated front direction, and centroids together.
+    fn hypotheses(&self) -> Vec<Similarity> {
+        let mesh = self.target.mesh;
+        // Support points and the centroid from an even stride over the target (≤ 20 000 points).
+        let stride = mesh.positions.len().div_ceil(20_000).max(1);
+        let tgt_sample: Vec<DVec3> = mesh.positions.iter().step_by(stride).copied().collect();
+        let tgt_centroid = tgt_sample.iter().copied().sum::<DVec3>() / tgt_sample.len().max(1) as f64;
+        let mut hyps = Vec::new();
+        for r in rotation_samples(self.params.rotations) {
+            let f = r * self.src.front;
+            let sup = *tgt_sample.iter().max_by(|a, b| a.dot(f).total_cmp(&b.dot(f))).unwrap_or(&tgt_centroid);
+            for &k in &self.params.scales {
+                let s = k * self.s0;
+                hyps.push(Similarity { rotation: r, scale: s, translation: sup - s * (r * self.src.front_point) });
+                hyps.push(Similarity { rotation: r, scale: s, translation: tgt_centroid - s * (r * self.src.centroid) });
+            }
+        }
+        hyps
+    }
+
+    fn icp_target(&self) -> IcpTarget<'_> {
+        IcpTarget { tree: self.target.tree, normals: Some(self.target.normals), border: Some(self.target.border) }
+    }
+
+    fn coarse_icp(&self) -> IcpParams {
+        IcpParams {
+            max_iterations: self.params.coarse_iterations,
+            trim_fraction: self.params.trim_fraction,
+            max_normal_angle: Some(self.params.max_normal_angle),
+            estimate_scale: true,
+            ..Default::default()
+        }
+    }
+
+    fn scale_ok(&self, t: &Similarity) -> bool {
+        let lo = self.params.scales.iter().copied().fold(f64::INFINITY, f64::min);
+        t.scale > 0.25 * self.s0 * lo && t.scale < self.params.max_scale * self.s0
+    }
+
+    /// Inlier fraction of the fine sample under `t`.
+    fn fine_score(&self, t: &Similarity) -> f64 {
+        let gate = self.params.inlier_distance * self.src.diag * t.scale;
+        score(t, &self.src.fine, &self.src.fine_n, self.target, gate, self.params.max_normal_angle.cos())
+    }
+
+    /// The coarse ICP of every hypothesis, scored on the fine sample; best first (ties by
+    /// hypothesis order: the sort is stable, so the result is deterministic).
+    fn coarse(&self, hyps: &[Similarity], origin: &'static str) -> Vec<(f64, Similarity, &'static str)> {
+        let p = self.coarse_icp();
+        let cloud = Cloud { points: &self.src.coarse, normals: Some(&self.src.coarse_n), border: None };
+        let mut out: Vec<(f64, Similarity, &'static str)> = hyps
+            .par_iter()
+            .map(|h| match icp::icp(cloud, self.icp_target(), *h, &p) {
+                Ok(r) if self.scale_ok(&r.target_from_source) => (self.fine_score(&r.target_from_source), r.target_from_source, origin),
+                _ => (0.0, *h, origin),
+            })
+            .collect();
+        out.sort_by(|a, b| b.0.total_cmp(&a.0));
+        out
+    }
+
+    /// Whether two poses differ (rotation by more than `distinct_angle`, or the source centroid
+    /// mapped more than 5 % of the scaled source diagonal apart).
+    fn different(&self, a: &Similarity, b: &Similarity) -> bool {
+        let turn = Similarity { rotation: a.rotation.transpose() * b.rotation, ..Similarity::IDENTITY }.angle();
+        turn > self.params.distinct_angle || a.apply(self.src.centroid).distance(b.apply(self.src.centroid)) > 0.05 * self.src.diag * b.scale
+    }
+
+    /// The first `k` mutually distinct entries of a best-first pool.
+    fn distinct(&self, pool: &[(f64, Similarity, &'static str)], k: usize) -> Vec<(f64, Similarity, &'static str)> {
+        let mut out: Vec<(f64, Similarity, &'static str)> = Vec::new();
+        for c in pool.iter().filter(|c| c.0 > 0.0) {
+            if out.len() >= k {
+                break;
+            }
+            if out.iter().all(|o| self.different(&o.1, &c.1)) {
+                out.push(*c);
+            }
+        }
+        out
+    }
+
+    /// `t` turned by `widen_angle` about each of [`TURN_AXES`] (source frame, about the source
+    /// centroid, which stays where `t` puts it).
+    fn turns(&self, t: &Similarity) -> Vec<Similarity> {
+        TURN_AXES.iter().map(|a| self.turned(t, DMat3::from_axis_angle(DVec3::from_array(*a).normalize(), self.params.widen_angle))).collect()
+    }
+
+    fn turned(&self, t: &Similarity, r: DMat3) -> Similarity {
+        let rotation = t.rotation * r;
+        Similarity { rotation, scale: t.scale, translation: t.apply(self.src.centroid) - t.scale * (rotation * self.src.centroid) }
+    }
+
+    /// `t` turned 180° about the source's front direction: the face upside down.
+    fn upside_down(&self, t: &Similarity) -> Similarity {
+        self.turned(t, DMat3::from_axis_angle(self.src.front, std::f64::consts::PI))
+    }
+
+    /// The fine ICP of every finalist, scored; best first.
+    fn fine(&self, finalists: &[(f64, Similarity, &'static str)]) -> Vec<Candidate> {
+        let p = IcpParams {
+            max_iterations: self.params.fine_iterations,
+            max_correspondence_distance: Some(self.params.fine_max_distance),
+            trim_fraction: self.params.fine_trim_fraction,
+            symmetric: true,
+            reject_border: true,
+            ..self.coarse_icp()
+        };
+        let cloud = Cloud { points: &self.src.fine, normals: Some(&self.src.fine_n), border: Some(&self.src.fine_b) };
+        let mut out: Vec<Candidate> = finalists
+            .par_iter()
+            .filter_map(|(_, t, origin)| {
+                let icp = icp::icp(cloud, self.icp_target(), *t, &p).ok()?;
+                let tf = icp.target_from_source;
+                self.scale_ok(&tf).then(|| Candidate { target_from_source: tf, score: self.fine_score(&tf), origin, landmarks: None, icp })
+            })
+            .collect();
+        out.sort_by(|a, b| b.score.total_cmp(&a.score));
+        out
+    }
+}
+
+/// The face check of one pose (see [`LandmarkCheck`]); `None` with fewer than 4 landmarks.
+fn landmark_check(source: &Mesh, landmarks: &[u32], t: &Similarity, target: &AlignTarget, params: &AlignParams) -> Option<LandmarkCheck> {
+    let pts: Vec<DVec3> = landmarks.iter().map(|&v| source.positions[v as usize]).collect();
+    let pick: Vec<usize> = farthest_point_sample(&pts, params.check_landmarks).into_iter().map(|i| i as usize).collect();
+    if pick.len() < 4 {
+        return None;
+    }
+    let aligned: Vec<DVec3> = source.positions.iter().map(|&p| t.apply(p)).collect();
+    let normals = source.vertex_normals_at(&aligned);
+    let face = crate::Aabb::from_points(&aligned).diagonal();
+    let src_tree = PointTree::new(&aligned);
+    let icp_target = IcpTarget { tree: target.tree, normals: Some(target.normals), border: Some(target.border) };
+    let search = crate::landmarks::LandmarkSearchParams { radii: params.check_radii.clone(), ..Default::default() };
+    let from: Vec<DVec3> = pick.iter().map(|&i| t.apply(pts[i])).collect();
+    let found: Vec<DVec3> = from
+        .par_iter()
+        .map(|&p| crate::landmarks::regional_fit(p, &aligned, &normals, &src_tree, face, icp_target, &search).map(|(r, _)| r.apply(p)).unwrap_or(p))
+        .collect();
+    let c = from.iter().copied().sum::<DVec3>() / from.len() as f64;
+    let radius = (from.iter().map(|p| p.distance_squared(c)).sum::<f64>() / from.len() as f64).sqrt().max(f64::MIN_POSITIVE);
+    let fit = rigid::umeyama(&from, &found, None).ok()?;
+    let rms = (from.iter().zip(&found).map(|(a, b)| fit.apply(*a).distance_squared(*b)).sum::<f64>() / from.len() as f64).sqrt();
+    let mut moved: Vec<f64> = from.iter().zip(&found).map(|(a, b)| a.distance(*b)).collect();
+    moved.sort_by(f64::total_cmp);
+    Some(LandmarkCheck { count: from.len(), shape_residual: rms / radius, moved: moved[moved.len() / 2] / radius })
+}
+
+/// Picks the winner among the scored candidates (best score first): the best score, unless a
+/// contender within `ambiguous_ratio` of it passes the face check clearly better. Returns the
+/// winner's index, why it won, and warnings when the choice stays uncertain.
+fn decide(candidates: &mut [Candidate], search: &Search, params: &AlignParams) -> (usize, String, Vec<String>) {
+    let best = &candidates[0];
+    let mut warnings = Vec::new();
+    let contenders: Vec<usize> = (1..candidates.len())
+        .filter(|&i| candidates[i].score >= params.ambiguous_ratio * best.score && search.different(&candidates[i].target_from_source, &best.target_from_source))
+        .collect();
+    let residual = |c: &Candidate| c.landmarks.map_or(f64::INFINITY, |l| l.shape_residual);
+    let mut winner = 0;
+    let mut decision = match contenders.first() {
+        None => {
+            let next = candidates.iter().skip(1).find(|c| search.different(&c.target_from_source, &best.target_from_source)).map_or(0.0, |c| c.score);
+            format!("best score {:.3} clearly ahead of the next distinct pose ({next:.3})", best.score)
+        }
+        Some(_) => String::new(),
     };
-    let bt = best.target_from_source;
-    let different = |t: &Similarity| {
-        let c_best = bt.apply(src_centroid);
-        t.apply(src_centroid).distance(c_best) > 0.05 * src_diag * bt.scale
-            || (t.rotation.transpose() * bt.rotation).to_cols_array().iter().zip(DMat3::IDENTITY.to_cols_array()).any(|(a, b)| (a - b).abs() > 0.1)
-    };
-    let runner_up_score = fine_results.iter().skip(1).find(|(_, r)| different(&r.target_from_source)).map_or(0.0, |r| r.0);
-    Ok(Alignment { target_from_source: bt, method: "automatic", hypotheses: hyps.len(), score: best_score, runner_up_score, icp: Some(best), stage_seconds })
+    if !contenders.is_empty() {
+        let by_face = std::iter::once(0).chain(contenders.iter().copied()).min_by(|&a, &b| residual(&candidates[a]).total_cmp(&residual(&candidates[b]))).unwrap_or(0);
+        let others = std::iter::once(0).chain(contenders.iter().copied()).filter(|&i| i != by_face).map(|i| residual(&candidates[i])).fold(f64::INFINITY, f64::min);
+        let r = residual(&candidates[by_face]);
+        if r.is_finite() && r * params.check_factor <= others {
+            winner = by_face;
+            decision = format!(
+                "{} poses scored within {:.0} % of the best ({:.3}); the face check decided: landmark shape residual {r:.3} vs {others:.3}",
+                contenders.len() + 1,
+                100.0 * (1.0 - params.ambiguous_ratio),
+                best.score
+            );
+        } else {
+            decision = format!("{} poses scored within {:.0} % of the best ({:.3}); the face check did not separate them: kept the best score", contenders.len() + 1, 100.0 * (1.0 - params.ambiguous_ratio), best.score);
+            warnings.push(format!(
+                "alignment: ambiguous: {} distinct poses fit the scan about equally well (scores {}) and the landmark check did not separate them; the pose may be wrong — give --tgt-landmarks",
+                contenders.len() + 1,
+                std::iter::once(best.score).chain(contenders.iter().map(|&i| candidates[i].score)).map(|s| format!("{s:.3}")).collect::<Vec<_>>().join(", ")
+            ));
+        }
+    }
+    if candidates[winner].score < params.min_score {
+        warnings.push(format!(
+            "alignment: only {:.0} % of the source face lands on the scan (below {:.0} %): the scan may not be a face, or the pose may be wrong — give --tgt-landmarks",
+            100.0 * candidates[winner].score,
+            100.0 * params.min_score
+        ));
+    }
+    (winner, decision, warnings)
 }
 
 #[cfg(test)]

@@ -129,6 +129,40 @@ pub struct LandmarkMatch {
     pub fitted: Option<TargetLandmark>,
 }
 
+/// The regional ICP of one landmark at `p` (aligned source frame): the transform that moves it
+/// and the steps taken. `face` is the aligned source's diagonal; `src_tree` indexes `aligned`.
+pub(crate) fn regional_fit(
+    p: DVec3,
+    aligned: &[DVec3],
+    normals: &[DVec3],
+    src_tree: &PointTree,
+    face: f64,
+    target: IcpTarget,
+    params: &LandmarkSearchParams,
+) -> Result<(Similarity, Vec<RegionStep>)> {
+    let mut t = Similarity::IDENTITY;
+    let mut regions = Vec::new();
+    for &r in &params.radii {
+        let radius = r * face;
+        // The region follows the landmark as the regional transform moves it: select
+        // around the landmark's rest position (regions are a property of the source).
+        let mut idx = src_tree.within(p, radius);
+        if idx.len() < params.min_region_vertices {
+            break;
+        }
+        idx.sort_unstable();
+        let n_region = idx.len();
+        let step = n_region.div_ceil(params.max_region_points.max(1));
+        let idx: Vec<u32> = idx.into_iter().step_by(step.max(1)).collect();
+        let pts: Vec<DVec3> = idx.iter().map(|&i| aligned[i as usize]).collect();
+        let nrm: Vec<DVec3> = idx.iter().map(|&i| normals[i as usize]).collect();
+        let res = icp::icp(Cloud { points: &pts, normals: Some(&nrm), border: None }, target, t, &params.icp)?;
+        t = res.target_from_source;
+        regions.push(RegionStep { radius_abs: radius, vertices: n_region, icp: res });
+    }
+    Ok((t, regions))
+}
+
 /// One shrinking step of the regional ICP.
 #[derive(Debug, Clone, Serialize)]
 pub struct RegionStep {
@@ -165,26 +199,7 @@ pub fn search(
         .par_iter()
         .map(|l| {
             let p = aligned[l.vertex as usize];
-            let mut t = Similarity::IDENTITY;
-            let mut regions = Vec::new();
-            for &r in &params.radii {
-                let radius = r * face;
-                // The region follows the landmark as the regional transform moves it: select
-                // around the landmark's rest position (regions are a property of the source).
-                let mut idx = src_tree.within(p, radius);
-                if idx.len() < params.min_region_vertices {
-                    break;
-                }
-                idx.sort_unstable();
-                let n_region = idx.len();
-                let step = n_region.div_ceil(params.max_region_points.max(1));
-                let idx: Vec<u32> = idx.into_iter().step_by(step.max(1)).collect();
-                let pts: Vec<DVec3> = idx.iter().map(|&i| aligned[i as usize]).collect();
-                let nrm: Vec<DVec3> = idx.iter().map(|&i| normals[i as usize]).collect();
-                let res = icp::icp(Cloud { points: &pts, normals: Some(&nrm), border: None }, target, t, &params.icp)?;
-                t = res.target_from_source;
-                regions.push(RegionStep { radius_abs: radius, vertices: n_region, icp: res });
-            }
+            let (t, regions) = regional_fit(p, aligned, &normals, &src_tree, face, target, params)?;
             let moved = t.apply(p);
             let hit = bvh.closest_point(moved, f64::INFINITY).ok_or_else(|| Error::mesh("target", "no triangles to snap landmarks to"))?;
             let (fitness, rmse) = regions.last().map_or((0.0, f64::INFINITY), |s| (s.icp.fitness, s.icp.rmse_abs));

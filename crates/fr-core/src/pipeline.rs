@@ -267,6 +267,9 @@ pub struct RegisterReport {
     pub timings: Vec<Timing>,
     /// What was skipped and why.
     pub skipped: Vec<Skipped>,
+    /// What the run could not decide or vouch for (e.g. an ambiguous automatic alignment), one
+    /// sentence each; the CLI prints them on stderr.
+    pub warnings: Vec<String>,
 }
 
 /// The result of a registration.
@@ -385,7 +388,8 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
 
     clock.start("alignment");
     let alignment = if given.is_empty() {
-        align::automatic(source, &align::AlignTarget { mesh: target, tree: &tree, normals: &search_normals, border: &search_border }, &params.align)?
+        let lm: Vec<u32> = input.source_landmarks.iter().map(|l| l.vertex).collect();
+        align::automatic_checked(source, &lm, &align::AlignTarget { mesh: target, tree: &tree, normals: &search_normals, border: &search_border }, &params.align)?
     } else {
         let what = names.target_landmarks.clone().unwrap_or_default();
         let (s, d): (Vec<DVec3>, Vec<DVec3>) =
@@ -406,6 +410,11 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
             runner_up_score: 0.0,
             icp: Some(r),
             stage_seconds: [0.0, 0.0],
+            check_seconds: 0.0,
+            widened: false,
+            candidates: Vec::new(),
+            decision: "from the given target landmarks".into(),
+            warnings: Vec::new(),
         }
     };
     clock.stop("alignment");
@@ -531,6 +540,7 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
         });
     }
     let searched: Vec<&LandmarkMatch> = matches.iter().filter(|m| !m.given).collect();
+    let alignment_warnings = alignment.warnings.clone();
     let landmark_summary = LandmarkSummary {
         given: matches.len() - searched.len(),
         searched: searched.len(),
@@ -565,6 +575,7 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
         face_area_vertices: err.stats.count,
         timings: clock.timings,
         skipped,
+        warnings: alignment_warnings,
     };
     Ok(Registration {
         fitted: source.with_positions(positions),
