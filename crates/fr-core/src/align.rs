@@ -36,8 +36,12 @@ pub struct AlignParams {
     pub coarse_points: usize,
     /// ICP iterations per hypothesis in the coarse stage. Default 6.
     pub coarse_iterations: usize,
-    /// Distinct poses kept for the fine stage (the best pose's upside-down twin is added).
-    /// Default 3.
+    /// Distinct coarse poses screened by a short fine ICP (`screen_iterations`). Default 16.
+    pub screen: usize,
+    /// ICP iterations of the screening. Default 15.
+    pub screen_iterations: usize,
+    /// Distinct screened poses kept for the fine stage (the best pose's upside-down twin is
+    /// added). Default 3.
     pub keep: usize,
     /// Source points in the fine stage. Default 500.
     pub fine_points: usize,
@@ -92,6 +96,8 @@ impl Default for AlignParams {
             scales: vec![0.5, 0.85],
             coarse_points: 150,
             coarse_iterations: 6,
+            screen: 16,
+            screen_iterations: 15,
             keep: 3,
             fine_points: 500,
             fine_iterations: 150,
@@ -311,31 +317,41 @@ pub fn automatic_checked(source: &Mesh, landmarks: &[u32], target: &AlignTarget,
     let search = Search { src: &src, target, params, s0 };
     let t0 = std::time::Instant::now();
     let hyps = search.hypotheses();
-    let mut pool = search.coarse(&hyps, "global");
+    let coarse = search.coarse(&hyps, "global");
     let t_coarse = t0.elapsed().as_secs_f64();
     let t1 = std::time::Instant::now();
-    let close = |pool: &[(f64, Similarity, &'static str)]| {
+    // Screening: a short fine ICP of the best distinct coarse poses (the coarse ranking is
+    // unreliable on partial scans; the fine ICP's basin is wide).
+    let mut pool = search.screen(&search.distinct(&coarse, params.screen));
+    let close = |pool: &[Hypothesis]| {
         let d = search.distinct(pool, 2);
         d.len() > 1 && d[1].0 >= params.widen_ratio * d[0].0
     };
     let widened = close(&pool);
     if widened {
-        let tops: Vec<Similarity> = search.distinct(&pool, params.widen_candidates).iter().map(|c| c.1).collect();
-        let turned: Vec<Similarity> = tops.iter().flat_map(|t| search.turns(t)).collect();
-        pool.extend(search.coarse(&turned, "widened"));
+        let turned: Vec<Similarity> = search.distinct(&pool, params.widen_candidates).iter().flat_map(|c| search.turns(&c.1)).collect();
+        let turned = search.coarse(&turned, "widened");
+        pool.extend(search.screen(&search.distinct(&turned, params.screen)));
         pool.sort_by(|a, b| b.0.total_cmp(&a.0));
     }
     let mut finalists = search.distinct(&pool, params.keep);
     if let Some(&(_, best, _)) = finalists.first() {
         finalists.push((0.0, search.upside_down(&best), "upside_down"));
     }
-    let mut candidates = search.fine(&finalists);
+    let mut candidates: Vec<Candidate> = Vec::new();
+    for c in search.fine(&finalists, params.fine_iterations) {
+        if candidates.iter().all(|k| search.different(&k.target_from_source, &c.target_from_source)) {
+            candidates.push(c);
+        }
+    }
     let t_fine = t1.elapsed().as_secs_f64();
     if candidates.is_empty() {
         return Err(Error::numerical("alignment", "no alignment hypothesis converged: is the target a face?"));
     }
     let t2 = std::time::Instant::now();
-    for c in candidates.iter_mut().take(params.keep) {
+    // The face check: the best pose and every contender within `ambiguous_ratio` of it.
+    let contender = params.ambiguous_ratio * candidates[0].score;
+    for c in candidates.iter_mut().filter(|c| c.score >= contender) {
         c.landmarks = landmark_check(source, landmarks, &c.target_from_source, target, params);
     }
     let t_check = t2.elapsed().as_secs_f64();
@@ -375,6 +391,9 @@ const TURN_AXES: [[f64; 3]; 14] = [
     [-1.0, -1.0, 1.0],
     [-1.0, -1.0, -1.0],
 ];
+
+/// A pose with its score and where it came from.
+type Hypothesis = (f64, Similarity, &'static str);
 
 /// The automatic search's shared state.
 struct Search<'a> {
@@ -417,6 +436,7 @@ impl Search<'_> {
             trim_fraction: self.params.trim_fraction,
             max_normal_angle: Some(self.params.max_normal_angle),
             estimate_scale: true,
+            reject_border: true,
             ..Default::default()
         }
     }
@@ -434,10 +454,10 @@ impl Search<'_> {
 
     /// The coarse ICP of every hypothesis, scored on the fine sample; best first (ties by
     /// hypothesis order: the sort is stable, so the result is deterministic).
-    fn coarse(&self, hyps: &[Similarity], origin: &'static str) -> Vec<(f64, Similarity, &'static str)> {
+    fn coarse(&self, hyps: &[Similarity], origin: &'static str) -> Vec<Hypothesis> {
         let p = self.coarse_icp();
         let cloud = Cloud { points: &self.src.coarse, normals: Some(&self.src.coarse_n), border: None };
-        let mut out: Vec<(f64, Similarity, &'static str)> = hyps
+        let mut out: Vec<Hypothesis> = hyps
             .par_iter()
             .map(|h| match icp::icp(cloud, self.icp_target(), *h, &p) {
                 Ok(r) if self.scale_ok(&r.target_from_source) => (self.fine_score(&r.target_from_source), r.target_from_source, origin),
@@ -456,8 +476,8 @@ impl Search<'_> {
     }
 
     /// The first `k` mutually distinct entries of a best-first pool.
-    fn distinct(&self, pool: &[(f64, Similarity, &'static str)], k: usize) -> Vec<(f64, Similarity, &'static str)> {
-        let mut out: Vec<(f64, Similarity, &'static str)> = Vec::new();
+    fn distinct(&self, pool: &[Hypothesis], k: usize) -> Vec<Hypothesis> {
+        let mut out: Vec<Hypothesis> = Vec::new();
         for c in pool.iter().filter(|c| c.0 > 0.0) {
             if out.len() >= k {
                 break;
@@ -485,10 +505,15 @@ impl Search<'_> {
         self.turned(t, DMat3::from_axis_angle(self.src.front, std::f64::consts::PI))
     }
 
-    /// The fine ICP of every finalist, scored; best first.
-    fn fine(&self, finalists: &[(f64, Similarity, &'static str)]) -> Vec<Candidate> {
+    /// [`Self::fine`] with `screen_iterations`, as hypotheses.
+    fn screen(&self, poses: &[Hypothesis]) -> Vec<Hypothesis> {
+        self.fine(poses, self.params.screen_iterations).into_iter().map(|c| (c.score, c.target_from_source, c.origin)).collect()
+    }
+
+    /// The fine ICP (`iterations`) of every pose, scored; best first.
+    fn fine(&self, finalists: &[Hypothesis], iterations: usize) -> Vec<Candidate> {
         let p = IcpParams {
-            max_iterations: self.params.fine_iterations,
+            max_iterations: iterations,
             max_correspondence_distance: Some(self.params.fine_max_distance),
             trim_fraction: self.params.fine_trim_fraction,
             symmetric: true,
