@@ -82,6 +82,13 @@ pub struct LandmarkSearchParams {
     /// Larger regions are subsampled evenly (every k-th vertex in index order) to at most this
     /// many points for the ICP. Default 400 (on the bundled faces 1000 gave the same landmark errors at 2.4× the time).
     pub max_region_points: usize,
+    /// Region radii of a second search from the source bent onto the first search's matches
+    /// (a landmark TPS of the aligned source, regularised by `bend_regularization`): its
+    /// regions then already have the target face's shape, so the rigid regional ICPs fit
+    /// closer. Relative like `radii`; empty: one search only. Default [0.11, 0.07].
+    pub second_radii: Vec<f64>,
+    /// λ of that TPS, relative to the aligned source's diagonal. Default 0.01.
+    pub bend_regularization: f64,
 }
 
 impl Default for LandmarkSearchParams {
@@ -98,6 +105,8 @@ impl Default for LandmarkSearchParams {
             },
             min_region_vertices: 30,
             max_region_points: 400,
+            second_radii: vec![0.11, 0.07],
+            bend_regularization: 0.01,
         }
     }
 }
@@ -176,12 +185,48 @@ pub struct RegionStep {
 
 /// The method's landmark correspondence: for each source landmark, rigid-ICP a region of source
 /// vertices around it against the target, shrinking the region step by step; the match is the
-/// closest point on the target *surface* to the regionally aligned landmark.
+/// closest point on the target *surface* to the regionally aligned landmark. With
+/// `second_radii`, the search runs again from the source bent onto the first matches.
 ///
 /// `aligned` are the source positions under the initial alignment (target frame); `tree`
 /// indexes the target vertices with `target_normals`; `bvh` is over the target triangles.
 #[allow(clippy::too_many_arguments)]
 pub fn search(
+    source: &Mesh,
+    aligned: &[DVec3],
+    landmarks: &[SourceLandmark],
+    tree: &PointTree,
+    target_normals: &[DVec3],
+    target_border: &[bool],
+    bvh: &Bvh,
+    params: &LandmarkSearchParams,
+) -> Result<Vec<LandmarkMatch>> {
+    let first = search_once(source, aligned, landmarks, tree, target_normals, target_border, bvh, params)?;
+    if params.second_radii.is_empty() || landmarks.len() < 4 {
+        return Ok(first);
+    }
+    let from: Vec<DVec3> = landmarks.iter().map(|l| aligned[l.vertex as usize]).collect();
+    let to: Vec<DVec3> = first.iter().map(|m| m.target.point()).collect();
+    let face = crate::Aabb::from_points(aligned).diagonal();
+    let Ok(bend) = crate::tps::Tps::fit(&from, &to, params.bend_regularization * face) else {
+        return Ok(first);
+    };
+    let bent = bend.warp(aligned);
+    let second = LandmarkSearchParams { radii: params.second_radii.clone(), second_radii: Vec::new(), ..params.clone() };
+    let mut out = search_once(source, &bent, landmarks, tree, target_normals, target_border, bvh, &second)?;
+    // Moves are reported from the globally aligned landmark; the first search's regions first.
+    for (m, f) in out.iter_mut().zip(first) {
+        m.moved_abs = m.target.point().distance(aligned[m.vertex as usize]);
+        let mut regions = f.regions;
+        regions.append(&mut m.regions);
+        m.regions = regions;
+    }
+    Ok(out)
+}
+
+/// One regional search from `aligned` with `params.radii`.
+#[allow(clippy::too_many_arguments)]
+fn search_once(
     source: &Mesh,
     aligned: &[DVec3],
     landmarks: &[SourceLandmark],
