@@ -171,7 +171,9 @@ fn turn(axis: DVec3, angle: f64) -> Similarity {
 
 #[test]
 fn upside_down_and_oblique_turns_align() {
-    for (name, axis, angle) in [("upside down", DVec3::Z, std::f64::consts::PI), ("oblique 2.3 rad", DVec3::new(0.3, -0.8, 0.5), 2.3), ("on its back", DVec3::X, -1.7)] {
+    for (name, axis, angle) in
+        [("upside down", DVec3::Z, std::f64::consts::PI), ("oblique 2.3 rad", DVec3::new(0.3, -0.8, 0.5), 2.3), ("on its back", DVec3::X, -1.7)]
+    {
         assert_aligns(&format!("ICT scan {name}"), scan("ict_scan").transformed(&turn(axis, angle)));
     }
     assert_aligns("Lee upside down", scan("lee").transformed(&turn(DVec3::new(0.1, 0.2, 1.0), 3.0)));

@@ -357,7 +357,12 @@ pub fn automatic_checked(source: &Mesh, landmarks: &[u32], target: &AlignTarget,
     let t_check = t2.elapsed().as_secs_f64();
     let (winner, decision, warnings) = decide(&mut candidates, &search, params);
     let best = candidates[winner].clone();
-    let runner_up_score = candidates.iter().enumerate().filter(|(i, c)| *i != winner && search.different(&c.target_from_source, &best.target_from_source)).map(|(_, c)| c.score).fold(0.0, f64::max);
+    let runner_up_score = candidates
+        .iter()
+        .enumerate()
+        .filter(|(i, c)| *i != winner && search.different(&c.target_from_source, &best.target_from_source))
+        .map(|(_, c)| c.score)
+        .fold(0.0, f64::max);
     Ok(Alignment {
         target_from_source: best.target_from_source,
         method: "automatic",
@@ -568,7 +573,9 @@ fn decide(candidates: &mut [Candidate], search: &Search, params: &AlignParams) -
     let best = &candidates[0];
     let mut warnings = Vec::new();
     let contenders: Vec<usize> = (1..candidates.len())
-        .filter(|&i| candidates[i].score >= params.ambiguous_ratio * best.score && search.different(&candidates[i].target_from_source, &best.target_from_source))
+        .filter(|&i| {
+            candidates[i].score >= params.ambiguous_ratio * best.score && search.different(&candidates[i].target_from_source, &best.target_from_source)
+        })
         .collect();
     let residual = |c: &Candidate| c.landmarks.map_or(f64::INFINITY, |l| l.shape_residual);
     let mut winner = 0;
@@ -580,8 +587,10 @@ fn decide(candidates: &mut [Candidate], search: &Search, params: &AlignParams) -
         Some(_) => String::new(),
     };
     if !contenders.is_empty() {
-        let by_face = std::iter::once(0).chain(contenders.iter().copied()).min_by(|&a, &b| residual(&candidates[a]).total_cmp(&residual(&candidates[b]))).unwrap_or(0);
-        let others = std::iter::once(0).chain(contenders.iter().copied()).filter(|&i| i != by_face).map(|i| residual(&candidates[i])).fold(f64::INFINITY, f64::min);
+        let by_face =
+            std::iter::once(0).chain(contenders.iter().copied()).min_by(|&a, &b| residual(&candidates[a]).total_cmp(&residual(&candidates[b]))).unwrap_or(0);
+        let others =
+            std::iter::once(0).chain(contenders.iter().copied()).filter(|&i| i != by_face).map(|i| residual(&candidates[i])).fold(f64::INFINITY, f64::min);
         let r = residual(&candidates[by_face]);
         if r.is_finite() && r * params.check_factor <= others {
             winner = by_face;
@@ -592,7 +601,12 @@ fn decide(candidates: &mut [Candidate], search: &Search, params: &AlignParams) -
                 best.score
             );
         } else {
-            decision = format!("{} poses scored within {:.0} % of the best ({:.3}); the face check did not separate them: kept the best score", contenders.len() + 1, 100.0 * (1.0 - params.ambiguous_ratio), best.score);
+            decision = format!(
+                "{} poses scored within {:.0} % of the best ({:.3}); the face check did not separate them: kept the best score",
+                contenders.len() + 1,
+                100.0 * (1.0 - params.ambiguous_ratio),
+                best.score
+            );
             warnings.push(format!(
                 "alignment: ambiguous: {} distinct poses fit the scan about equally well (scores {}) and the landmark check did not separate them; the pose may be wrong — give --tgt-landmarks",
                 contenders.len() + 1,

@@ -389,7 +389,12 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
     clock.start("alignment");
     let alignment = if given.is_empty() {
         let lm: Vec<u32> = input.source_landmarks.iter().map(|l| l.vertex).collect();
-        align::automatic_checked(source, &lm, &align::AlignTarget { mesh: target, tree: &tree, normals: &search_normals, border: &search_border }, &params.align)?
+        align::automatic_checked(
+            source,
+            &lm,
+            &align::AlignTarget { mesh: target, tree: &tree, normals: &search_normals, border: &search_border },
+            &params.align,
+        )?
     } else {
         let what = names.target_landmarks.clone().unwrap_or_default();
         let (s, d): (Vec<DVec3>, Vec<DVec3>) =
