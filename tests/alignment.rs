@@ -73,7 +73,7 @@ impl Scan {
     fn decimated(mut self, target: usize) -> Scan {
         let m = &self.mesh;
         let b = m.bounds();
-        let mut h = b.diagonal() / (target as f64).sqrt();
+        let mut h = 0.5 * b.diagonal() / (target as f64).sqrt();
         loop {
             let mut cell_of = std::collections::HashMap::new();
             let ids: Vec<u32> = m
@@ -219,7 +219,14 @@ fn an_ambiguous_target_is_warned_about() {
     let (pos, tri) = cap(40);
     let s = Scan { mesh: Mesh::new(pos, tri), landmarks: Vec::new() };
     let reg = register(&s);
-    eprintln!("cap: score {:.3}, runner-up {:.3}, warnings {:?}", reg.report.alignment.score, reg.report.alignment.runner_up_score, reg.report.warnings);
+    let a = &reg.report.alignment;
+    eprintln!(
+        "cap: score {:.3}, runner-up {:.3}, checks {:?}, warnings {:?}",
+        a.score,
+        a.runner_up_score,
+        a.candidates.iter().map(|c| c.landmarks).collect::<Vec<_>>(),
+        reg.report.warnings
+    );
     assert!(reg.report.warnings.iter().any(|w| w.contains("alignment")), "{:?}", reg.report.warnings);
 }
 

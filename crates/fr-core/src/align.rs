@@ -84,6 +84,10 @@ pub struct AlignParams {
     /// Region radii of the face check's landmark search (as in the landmark search). Default
     /// [0.17, 0.11].
     pub check_radii: Vec<f64>,
+    /// Above this landmark shape residual of the chosen pose (see [`LandmarkCheck`]) the
+    /// alignment warns that the found landmarks are not face-shaped. Default 0.15 (right poses
+    /// measure 0.03–0.07 on the shared cases, wrong ones 0.08–0.5).
+    pub max_shape_residual: f64,
     /// Below this fine score the alignment warns that little of the face lands on the scan.
     /// Default 0.15.
     pub min_score: f64,
@@ -115,6 +119,7 @@ impl Default for AlignParams {
             check_factor: 1.5,
             check_landmarks: 12,
             check_radii: vec![0.17, 0.11],
+            max_shape_residual: 0.15,
             min_score: 0.15,
         }
     }
@@ -613,6 +618,12 @@ fn decide(candidates: &mut [Candidate], search: &Search, params: &AlignParams) -
                 std::iter::once(best.score).chain(contenders.iter().map(|&i| candidates[i].score)).map(|s| format!("{s:.3}")).collect::<Vec<_>>().join(", ")
             ));
         }
+    }
+    if let Some(l) = candidates[winner].landmarks.filter(|l| l.shape_residual > params.max_shape_residual) {
+        warnings.push(format!(
+            "alignment: the landmarks searched from the chosen pose do not have the source's configuration (shape residual {:.3} > {:.3}): the pose may be wrong — give --tgt-landmarks",
+            l.shape_residual, params.max_shape_residual
+        ));
     }
     if candidates[winner].score < params.min_score {
         warnings.push(format!(
