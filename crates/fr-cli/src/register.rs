@@ -130,6 +130,9 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
     let result = result?;
     let run = RunInfo::new("register", std::env::args().skip(1).collect(), rayon_threads());
     let total_seconds = job::write_job_folder(&args.out, &result, &run, &files.report_inputs(), read_seconds, started, None)?;
+    for w in &result.registration.report.warnings {
+        eprintln!("warning: {w}");
+    }
     if !args.quiet {
         let e = &result.registration.report.surface_error;
         eprintln!(

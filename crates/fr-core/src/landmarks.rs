@@ -82,6 +82,13 @@ pub struct LandmarkSearchParams {
     /// Larger regions are subsampled evenly (every k-th vertex in index order) to at most this
     /// many points for the ICP. Default 400 (on the bundled faces 1000 gave the same landmark errors at 2.4× the time).
     pub max_region_points: usize,
+    /// Region radii of a second search from the source bent onto the first search's matches
+    /// (a landmark TPS of the aligned source, regularised by `bend_regularization`): its
+    /// regions then already have the target face's shape, so the rigid regional ICPs fit
+    /// closer. Relative like `radii`; empty: one search only. Default [0.11, 0.07].
+    pub second_radii: Vec<f64>,
+    /// λ of that TPS, relative to the aligned source's diagonal. Default 0.01.
+    pub bend_regularization: f64,
 }
 
 impl Default for LandmarkSearchParams {
@@ -98,6 +105,8 @@ impl Default for LandmarkSearchParams {
             },
             min_region_vertices: 30,
             max_region_points: 400,
+            second_radii: vec![0.11, 0.07],
+            bend_regularization: 0.01,
         }
     }
 }
@@ -129,6 +138,40 @@ pub struct LandmarkMatch {
     pub fitted: Option<TargetLandmark>,
 }
 
+/// The regional ICP of one landmark at `p` (aligned source frame): the transform that moves it
+/// and the steps taken. `face` is the aligned source's diagonal; `src_tree` indexes `aligned`.
+pub(crate) fn regional_fit(
+    p: DVec3,
+    aligned: &[DVec3],
+    normals: &[DVec3],
+    src_tree: &PointTree,
+    face: f64,
+    target: IcpTarget,
+    params: &LandmarkSearchParams,
+) -> Result<(Similarity, Vec<RegionStep>)> {
+    let mut t = Similarity::IDENTITY;
+    let mut regions = Vec::new();
+    for &r in &params.radii {
+        let radius = r * face;
+        // The region follows the landmark as the regional transform moves it: select
+        // around the landmark's rest position (regions are a property of the source).
+        let mut idx = src_tree.within(p, radius);
+        if idx.len() < params.min_region_vertices {
+            break;
+        }
+        idx.sort_unstable();
+        let n_region = idx.len();
+        let step = n_region.div_ceil(params.max_region_points.max(1));
+        let idx: Vec<u32> = idx.into_iter().step_by(step.max(1)).collect();
+        let pts: Vec<DVec3> = idx.iter().map(|&i| aligned[i as usize]).collect();
+        let nrm: Vec<DVec3> = idx.iter().map(|&i| normals[i as usize]).collect();
+        let res = icp::icp(Cloud { points: &pts, normals: Some(&nrm), border: None }, target, t, &params.icp)?;
+        t = res.target_from_source;
+        regions.push(RegionStep { radius_abs: radius, vertices: n_region, icp: res });
+    }
+    Ok((t, regions))
+}
+
 /// One shrinking step of the regional ICP.
 #[derive(Debug, Clone, Serialize)]
 pub struct RegionStep {
@@ -142,12 +185,48 @@ pub struct RegionStep {
 
 /// The method's landmark correspondence: for each source landmark, rigid-ICP a region of source
 /// vertices around it against the target, shrinking the region step by step; the match is the
-/// closest point on the target *surface* to the regionally aligned landmark.
+/// closest point on the target *surface* to the regionally aligned landmark. With
+/// `second_radii`, the search runs again from the source bent onto the first matches.
 ///
 /// `aligned` are the source positions under the initial alignment (target frame); `tree`
 /// indexes the target vertices with `target_normals`; `bvh` is over the target triangles.
 #[allow(clippy::too_many_arguments)]
 pub fn search(
+    source: &Mesh,
+    aligned: &[DVec3],
+    landmarks: &[SourceLandmark],
+    tree: &PointTree,
+    target_normals: &[DVec3],
+    target_border: &[bool],
+    bvh: &Bvh,
+    params: &LandmarkSearchParams,
+) -> Result<Vec<LandmarkMatch>> {
+    let first = search_once(source, aligned, landmarks, tree, target_normals, target_border, bvh, params)?;
+    if params.second_radii.is_empty() || landmarks.len() < 4 {
+        return Ok(first);
+    }
+    let from: Vec<DVec3> = landmarks.iter().map(|l| aligned[l.vertex as usize]).collect();
+    let to: Vec<DVec3> = first.iter().map(|m| m.target.point()).collect();
+    let face = crate::Aabb::from_points(aligned).diagonal();
+    let Ok(bend) = crate::tps::Tps::fit(&from, &to, params.bend_regularization * face) else {
+        return Ok(first);
+    };
+    let bent = bend.warp(aligned);
+    let second = LandmarkSearchParams { radii: params.second_radii.clone(), second_radii: Vec::new(), ..params.clone() };
+    let mut out = search_once(source, &bent, landmarks, tree, target_normals, target_border, bvh, &second)?;
+    // Moves are reported from the globally aligned landmark; the first search's regions first.
+    for (m, f) in out.iter_mut().zip(first) {
+        m.moved_abs = m.target.point().distance(aligned[m.vertex as usize]);
+        let mut regions = f.regions;
+        regions.append(&mut m.regions);
+        m.regions = regions;
+    }
+    Ok(out)
+}
+
+/// One regional search from `aligned` with `params.radii`.
+#[allow(clippy::too_many_arguments)]
+fn search_once(
     source: &Mesh,
     aligned: &[DVec3],
     landmarks: &[SourceLandmark],
@@ -165,26 +244,7 @@ pub fn search(
         .par_iter()
         .map(|l| {
             let p = aligned[l.vertex as usize];
-            let mut t = Similarity::IDENTITY;
-            let mut regions = Vec::new();
-            for &r in &params.radii {
-                let radius = r * face;
-                // The region follows the landmark as the regional transform moves it: select
-                // around the landmark's rest position (regions are a property of the source).
-                let mut idx = src_tree.within(p, radius);
-                if idx.len() < params.min_region_vertices {
-                    break;
-                }
-                idx.sort_unstable();
-                let n_region = idx.len();
-                let step = n_region.div_ceil(params.max_region_points.max(1));
-                let idx: Vec<u32> = idx.into_iter().step_by(step.max(1)).collect();
-                let pts: Vec<DVec3> = idx.iter().map(|&i| aligned[i as usize]).collect();
-                let nrm: Vec<DVec3> = idx.iter().map(|&i| normals[i as usize]).collect();
-                let res = icp::icp(Cloud { points: &pts, normals: Some(&nrm), border: None }, target, t, &params.icp)?;
-                t = res.target_from_source;
-                regions.push(RegionStep { radius_abs: radius, vertices: n_region, icp: res });
-            }
+            let (t, regions) = regional_fit(p, aligned, &normals, &src_tree, face, target, params)?;
             let moved = t.apply(p);
             let hit = bvh.closest_point(moved, f64::INFINITY).ok_or_else(|| Error::mesh("target", "no triangles to snap landmarks to"))?;
             let (fitness, rmse) = regions.last().map_or((0.0, f64::INFINITY), |s| (s.icp.fitness, s.icp.rmse_abs));
