@@ -13,6 +13,7 @@ use clap::{Parser, Subcommand};
 
 mod animate;
 mod common;
+mod expressions;
 mod register;
 mod texture;
 
@@ -58,6 +59,11 @@ enum Command {
     /// seam-aware padding). Writes DIR/texture.png, DIR/texture_coverage.png, a textured
     /// DIR/registered.obj (+ .mtl) and DIR/registered.glb, and DIR/report.json.
     Texture(texture::TextureArgs),
+    /// A person's own blendshapes from an expression session: register the neutral scan (or
+    /// reuse --registered), track each --scan NAME=SCAN from the neutral fit (head motion, then
+    /// the expression), write DIR/blendshapes.glb (one morph target per scan on the fitted
+    /// neutral), DIR/registered.obj, DIR/NAME/registered.obj and DIR/report.json.
+    Expressions(expressions::ExpressionsArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -98,6 +104,7 @@ fn output_locations(command: &Command) -> Vec<common::Watched> {
         Command::Register(a) => vec![Watched::dir(&a.out)],
         Command::Demo(d) => vec![Watched::dir(&d.out)],
         Command::Texture(a) => vec![Watched::dir(&a.out)],
+        Command::Expressions(a) => vec![Watched::dir(&a.out)],
         Command::TrainMarkers(a) => vec![file(&a.out)],
         Command::Animate(a) => std::iter::once(file(&a.out)).chain(a.obj_frames.as_deref().map(Watched::dir)).collect(),
         Command::Retarget(a) => std::iter::once(file(&a.out)).chain(a.obj_frames.as_deref().map(Watched::dir)).collect(),
@@ -138,6 +145,7 @@ fn main() -> ExitCode {
         Command::Animate(a) => animate::animate(&a, started),
         Command::Retarget(a) => animate::retarget(&a, started),
         Command::Texture(a) => texture::run(&a, started),
+        Command::Expressions(a) => expressions::run(&a, started),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

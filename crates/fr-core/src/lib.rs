@@ -22,6 +22,7 @@
 //! | [`mvc`] | mean value coordinates of region interiors w.r.t. their boundary loops |
 //! | [`animation`] | regions, marker training, markers → boundary → interior, retargeting |
 //! | [`pipeline`] | the stages composed, with documented parameters |
+//! | [`track`] | expression scans tracked from the fitted neutral: a person's own blendshapes |
 //!
 //! Conventions: lengths in parameter structs are relative to the target's bounding-box diagonal
 //! unless their name ends in `_abs`; angles are in radians; transforms are named
@@ -48,6 +49,7 @@ pub mod spatial;
 mod testing;
 pub mod texture;
 pub mod tps;
+pub mod track;
 
 pub use error::{Error, Result};
 pub use mesh::{Aabb, Mesh, TextureRef, UvChannel};

@@ -371,6 +371,35 @@ pub struct SynthesizedTexture {
     pub report: TextureReport,
 }
 
+/// Colours of a mesh's texture at surface points: a bilinear sampler of `image` whose taps
+/// outside the mesh's UV islands are left out (as the texture synthesis samples).
+pub struct SurfaceColour<'a> {
+    mesh: &'a Mesh,
+    uv: &'a UvChannel,
+    sampler: Sampler<'a>,
+}
+
+impl<'a> SurfaceColour<'a> {
+    /// The sampler of `mesh`'s texture `image`; `None` when the mesh has no UVs.
+    pub fn new(mesh: &'a Mesh, image: &'a RgbaImage) -> Option<SurfaceColour<'a>> {
+        let uv = mesh.uv.as_ref().filter(|u| !u.coords.is_empty() && u.triangles.len() == mesh.triangles.len())?;
+        Some(SurfaceColour { mesh, uv, sampler: Sampler::new(image, Some(uv)) })
+    }
+
+    /// RGB (0–255) at the point with barycentric coordinates `w` on triangle `triangle`.
+    pub fn at(&self, triangle: u32, w: DVec3) -> [f64; 3] {
+        let [a, b, c] = self.uv.triangles[triangle as usize];
+        let uv = w.x * self.uv.coords[a as usize] + w.y * self.uv.coords[b as usize] + w.z * self.uv.coords[c as usize];
+        let s = self.sampler.sample(uv);
+        [s[0], s[1], s[2]]
+    }
+
+    /// The mesh sampled.
+    pub fn mesh(&self) -> &Mesh {
+        self.mesh
+    }
+}
+
 /// Bilinear sampler of a texture with an optional mask of usable texels.
 struct Sampler<'a> {
     image: &'a RgbaImage,

@@ -1,0 +1,735 @@
+//! Tracking an expression scan from the fitted neutral: a person's own blendshapes from an
+//! expression session.
+//!
+//! Each expression scan of a session is *tracked from the neutral fit*, not registered from
+//! scratch. With the fitted neutral Nᵢ (in the neutral scan's frame) the model of the expression
+//! is `S(Nᵢ + Dᵢ)`, S = scan_from_neutral the rigid head motion and D the expression, a
+//! displacement in the neutral's frame. Three fits follow one another, each starting where the
+//! one before ended, each a Gauss–Newton fit of S and the coefficients of a linear basis of D:
+//!
+//! 1. **prior**: D = Σₖ cₖ Bₖ, the source's own blendshapes carried onto the fitted neutral (what
+//!    faces do; the skin's slide along the surface comes with them). Without a prior this stage
+//!    is the smooth free field of stage 3.
+//! 2. **gains**: each blendshape that stage 1 activated is reshaped by a smooth gain field,
+//!    D = Σₖ Σₘ cₖ (1 + gₖₘ) φₖₘ Bₖ with φₖₘ a partition of unity over `gain_centres`
+//!    farthest-point centres on the mode's own support: this person's version of the expression
+//!    (stronger here, weaker there); the weak modes of stage 1 are dropped.
+//! 3. **residual** (`residual_centres` > 0): a free smooth field Σₘ φₘ aₘ (aₘ ∈ ℝ³) for what no
+//!    blendshape shows.
+//!
+//! Each Gauss–Newton step minimises, in the neutral's frame,
+//!
+//! ```text
+//! Σᵢ (nᵢ·(xᵢ − qᵢ))²  +  w_t Σⱼ ‖xⱼ − tⱼ‖²  +  μ ‖c‖²
+//! ```
+//!
+//! over a farthest-point sample i (closest points qᵢ on the scan, gated by distance, normal and
+//! the scan's border as the registration gates them) and, when both scans are textured, the
+//! texture matches j: the scan textures belong to the skin, so a small feature of the neutral's
+//! texture around vertex j (a colour rare in its neighbourhood) is found again near the model in
+//! the expression scan; the centroid of that colour there, less the vertex's offset from the
+//! centroid in the neutral, is tⱼ. That pins the slide along the surface that point-to-plane
+//! distances cannot see (an eyelid closing over the eye). μ relaxes from stiff to
+//! `regularization` (relative to the mean diagonal of the normal equations' coefficient block,
+//! so it is dimensionless), S is rigid (a session has one scale).
+//!
+//! The result is checked: a scan is *rejected* (not the same person, or the tracking failed)
+//! when the median distance of the fit to it or the fraction of the neutral's face that found it
+//! says so. No file I/O here.
+
+use std::time::Instant;
+
+use glam::{DMat3, DVec3};
+use nalgebra::{DMatrix, DVector};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::basis::ShapeBasis;
+use crate::metrics::{ErrorStats, surface_error};
+use crate::refine::{Pair, RefineTarget, pair};
+use crate::rigid::Similarity;
+use crate::spatial::{PointTree, farthest_point_sample};
+use crate::texture::SurfaceColour;
+use crate::{Error, Mesh, Result};
+
+/// One Gauss–Newton fit's parameters.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StageParams {
+    /// Vertices sampled (farthest-point) for the correspondences. Default 1500.
+    pub samples: usize,
+    /// Gauss–Newton steps (each with new correspondences). Default 80.
+    pub max_iterations: usize,
+    /// Stop when the correspondence RMSE changes by less than this fraction (once relaxed).
+    /// Default 1e-3.
+    pub rmse_epsilon: f64,
+    /// Dimensionless Tikhonov weight on the coefficients at the end. Default 1e-3.
+    pub regularization: f64,
+    /// The first step's weight; it relaxes by `regularization_decay` per step: the fit starts
+    /// stiff (few, large modes move), which keeps it out of local minima. Default 1.
+    pub initial_regularization: f64,
+    /// Factor per step. Default 0.7.
+    pub regularization_decay: f64,
+    /// Correspondence gate, relative to the scan's diagonal. Default 0.08 (an open jaw moves the
+    /// chin by several percent of it).
+    pub max_distance: f64,
+    /// Pairs whose normals differ by more than this are rejected (radians). Default 35°.
+    pub max_normal_angle: f64,
+    /// Reject correspondences on triangles touching the scan's border. Default true.
+    pub reject_border: bool,
+    /// With `reject_border`, still accept border pairs of the model's own border vertices (the
+    /// rim of an eye or the mouth pairing with the same rim of the scan). Default false.
+    pub pair_rims: bool,
+    /// Weight of a texture match (its three rows) against one point-to-plane row. Default 0
+    /// (off): on the shared session session_000 the matches as implemented made the fits worse
+    /// (median pooled error 9.6 % → 36 %), so they are not used unless asked for.
+    pub texture_weight: f64,
+}
+
+impl Default for StageParams {
+    fn default() -> Self {
+        StageParams {
+            samples: 1500,
+            max_iterations: 80,
+            rmse_epsilon: 1e-3,
+            regularization: 1e-3,
+            initial_regularization: 1.0,
+            regularization_decay: 0.7,
+            max_distance: 0.08,
+            max_normal_angle: 35f64.to_radians(),
+            reject_border: true,
+            pair_rims: false,
+            texture_weight: 0.0,
+        }
+    }
+}
+
+/// Tracking parameters.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrackParams {
+    /// Stage 1: the prior blendshapes and the head motion.
+    pub prior: StageParams,
+    /// Stages 2 and 3: the local fits (they start less stiff, stage 1 has placed the face, and end
+    /// stiffer: `regularization` 0.03).
+    pub local: StageParams,
+    /// Centres of each active mode's gain field (stage 2). Default 10; 0 turns the stage off.
+    pub gain_centres: usize,
+    /// Stage 2 reshapes the prior modes whose displacement (mean over the vertices) is at least
+    /// this fraction of the largest mode's. Default 0.05.
+    pub active_fraction: f64,
+    /// At most this many modes are reshaped (the strongest). Default 6.
+    pub max_active_modes: usize,
+    /// Centres of the free smooth residual of stage 3 (3 modes each); 0 turns it off. Without a
+    /// prior stage 1 is this field with at least 24 centres. Default 0.
+    pub residual_centres: usize,
+    /// Texture matches: the search radius around the model, relative to the scan's diagonal.
+    /// Default 0.03.
+    pub texture_radius: f64,
+    /// Texture matches: colours within this RGB distance (0–255) are the same. Default 40.
+    pub texture_tolerance: f64,
+    /// Texture matches: a vertex's colour is a feature when at most this fraction of its
+    /// neighbourhood in the neutral has it. Default 0.3.
+    pub texture_rarity: f64,
+    /// Distance gate of the surface error and of the fitted fraction, relative to the scan's
+    /// diagonal. Default 0.01.
+    pub surface_gate: f64,
+    /// A scan is rejected when the median distance of its fit to it exceeds this, relative to the
+    /// scan's diagonal. Default 0.002.
+    pub max_median_error: f64,
+    /// A scan is rejected when less than this fraction of the neutral's face (the fitted
+    /// neutral's vertices on the neutral scan) lies on it. Default 0.7.
+    pub min_fitted_fraction: f64,
+}
+
+impl Default for TrackParams {
+    fn default() -> Self {
+        TrackParams {
+            prior: StageParams::default(),
+            local: StageParams { initial_regularization: 0.03, regularization: 0.03, ..Default::default() },
+            gain_centres: 10,
+            active_fraction: 0.05,
+            max_active_modes: 6,
+            residual_centres: 0,
+            texture_radius: 0.03,
+            texture_tolerance: 40.0,
+            texture_rarity: 0.3,
+            surface_gate: 0.01,
+            max_median_error: 0.002,
+            min_fitted_fraction: 0.7,
+        }
+    }
+}
+
+impl TrackParams {
+    /// Checks the parameters; `what` names them in errors.
+    pub fn check(&self, what: &str) -> Result<()> {
+        let bad = |m: String| Err(Error::input(what, m));
+        for (name, p) in [("prior", &self.prior), ("local", &self.local)] {
+            let ok = p.samples >= 8
+                && p.max_iterations >= 1
+                && p.max_iterations <= 10_000
+                && p.max_distance > 0.0
+                && p.regularization >= 0.0
+                && p.initial_regularization >= 0.0
+                && (0.0..=1.0).contains(&p.regularization_decay)
+                && p.texture_weight >= 0.0;
+            if !ok {
+                return bad(format!(
+                    "{name}: samples ≥ 8, max_iterations 1..=10000, max_distance > 0, regularizations ≥ 0, regularization_decay in [0, 1], texture_weight ≥ 0"
+                ));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.active_fraction) || !(0.0..=1.0).contains(&self.min_fitted_fraction) || !(0.0..=1.0).contains(&self.texture_rarity) {
+            return bad("active_fraction, min_fitted_fraction and texture_rarity must be in [0, 1]".into());
+        }
+        if !(self.surface_gate > 0.0) || !(self.max_median_error > 0.0) || !(self.texture_radius > 0.0) || !(self.texture_tolerance > 0.0) {
+            return bad("surface_gate, max_median_error, texture_radius and texture_tolerance must be > 0".into());
+        }
+        if self.gain_centres > 200 || self.residual_centres > 200 || self.max_active_modes > 64 {
+            return bad("gain_centres and residual_centres must be ≤ 200, max_active_modes ≤ 64".into());
+        }
+        Ok(())
+    }
+}
+
+/// A textured scan's surface as dense coloured points (a barycentric grid on every triangle),
+/// for the texture matches.
+pub struct ColourCloud {
+    tree: PointTree,
+    colours: Vec<[f64; 3]>,
+}
+
+impl ColourCloud {
+    /// Samples `colour`'s mesh: `n`² points per triangle.
+    pub fn new(colour: &SurfaceColour, n: usize) -> ColourCloud {
+        let mesh = colour.mesh();
+        let n = n.max(1);
+        let grid: Vec<DVec3> = (0..n)
+            .flat_map(|i| (0..n - i).flat_map(move |j| [(i as f64 + 1.0 / 3.0, j as f64 + 1.0 / 3.0), (i as f64 + 2.0 / 3.0, j as f64 + 2.0 / 3.0)]))
+            .filter(|(a, b)| a + b < n as f64)
+            .map(|(a, b)| DVec3::new(a / n as f64, b / n as f64, 1.0 - (a + b) / n as f64))
+            .collect();
+        let samples: Vec<(DVec3, [f64; 3])> = (0..mesh.triangles.len())
+            .into_par_iter()
+            .flat_map_iter(|t| {
+                let [a, b, c] = mesh.corners(t);
+                grid.iter().map(move |w| (w.x * a + w.y * b + w.z * c, colour.at(t as u32, *w))).collect::<Vec<_>>()
+            })
+            .collect();
+        let points: Vec<DVec3> = samples.iter().map(|s| s.0).collect();
+        ColourCloud { tree: PointTree::new(&points), colours: samples.into_iter().map(|s| s.1).collect() }
+    }
+
+    /// Within `radius_abs` of `p`: how many points there are, and the count and centroid of those
+    /// within `tolerance` of `colour`.
+    fn matching(&self, p: DVec3, radius_abs: f64, colour: [f64; 3], tolerance: f64) -> (usize, usize, DVec3) {
+        let mut idx = self.tree.within(p, radius_abs);
+        idx.sort_unstable();
+        let t2 = tolerance * tolerance;
+        let (mut k, mut sum) = (0, DVec3::ZERO);
+        for &i in &idx {
+            let c = self.colours[i as usize];
+            if (0..3).map(|a| (c[a] - colour[a]).powi(2)).sum::<f64>() <= t2 {
+                k += 1;
+                sum += self.tree.points()[i as usize];
+            }
+        }
+        (idx.len(), k, if k > 0 { sum / k as f64 } else { p })
+    }
+}
+
+/// A texture feature of the neutral at a fitted vertex: its colour, how many neighbourhood points
+/// of the neutral have it, and the vertex's offset from their centroid (neutral frame).
+#[derive(Debug, Clone, Copy)]
+pub struct Feature {
+    /// The vertex.
+    pub vertex: u32,
+    colour: [f64; 3],
+    count: usize,
+    offset: DVec3,
+}
+
+/// The texture features of the fitted neutral: at its vertices `candidates`, those whose colour
+/// (sampled from the neutral scan where they lie) is rare in their neighbourhood.
+pub fn texture_features(
+    neutral: &[DVec3],
+    candidates: &[u32],
+    scan: &RefineTarget,
+    colour: &SurfaceColour,
+    cloud: &ColourCloud,
+    params: &TrackParams,
+) -> Vec<Feature> {
+    let diag = scan.mesh.bounds().diagonal();
+    let r = params.texture_radius * diag;
+    candidates
+        .par_iter()
+        .filter_map(|&v| {
+            let h = scan.bvh.closest_point(neutral[v as usize], params.surface_gate * diag)?;
+            let c = colour.at(h.triangle, h.barycentric);
+            let (all, k, centroid) = cloud.matching(h.point, r, c, params.texture_tolerance);
+            let rare = k >= 4 && (k as f64) <= params.texture_rarity * all as f64;
+            rare.then_some(Feature { vertex: v, colour: c, count: k, offset: neutral[v as usize] - centroid })
+        })
+        .collect()
+}
+
+/// The texture side of a tracking run: the neutral's features and the expression scan's colours.
+pub struct TextureCue<'a> {
+    /// Features of the fitted neutral ([`texture_features`]).
+    pub features: &'a [Feature],
+    /// The expression scan's coloured points.
+    pub cloud: &'a ColourCloud,
+}
+
+/// What the tracker starts from: the fitted neutral and what is known about it.
+pub struct TrackSource<'a> {
+    /// The fitted neutral (the source's topology), in the neutral scan's frame.
+    pub neutral: &'a Mesh,
+    /// The prior blendshapes on the fitted neutral's vertices, in its units (the source's own
+    /// blendshapes carried over, e.g. by [`crate::animation::retarget`]), if any.
+    pub prior: Option<&'a ShapeBasis>,
+    /// Per vertex of the fitted neutral: does it lie on the neutral scan (its face area)?
+    pub face: &'a [bool],
+}
+
+/// How a stage ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StageStop {
+    /// The RMSE stopped changing.
+    Converged,
+    /// `max_iterations` ran.
+    MaxIterations,
+}
+
+/// One stage of a tracking run.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrackStage {
+    /// "prior", "gains" or "residual".
+    pub stage: &'static str,
+    /// Modes fitted.
+    pub modes: usize,
+    /// Gauss–Newton iterations.
+    pub iterations: usize,
+    /// Why it stopped.
+    pub stop: StageStop,
+    /// Accepted sample correspondences at the end.
+    pub accepted: usize,
+    /// Samples tried.
+    pub samples: usize,
+    /// Texture matches used in the last step (0 without textures).
+    pub texture_matches: usize,
+    /// Correspondence RMSE at the first and the last search (scan units).
+    pub rmse_abs: [f64; 2],
+    /// Seconds.
+    pub seconds: f64,
+}
+
+/// One stage's result.
+struct StageFit {
+    coefficients: Vec<f64>,
+    scan_from_neutral: Similarity,
+    report: TrackStage,
+}
+
+/// A correspondence in the neutral's frame: vertex, target point, normal (zero for a texture
+/// match: point-to-point) and weight.
+type Row = (u32, DVec3, DVec3, f64);
+
+/// Fits the rigid head motion and `basis`'s coefficients (rest positions `rest` on `neutral`'s
+/// topology) to the scan, from `init`.
+#[allow(clippy::too_many_arguments)]
+fn fit_stage(
+    stage: &'static str,
+    neutral: &Mesh,
+    rest: &[DVec3],
+    basis: &ShapeBasis,
+    init: Similarity,
+    scan: &RefineTarget,
+    texture: Option<&TextureCue>,
+    params: &StageParams,
+    track: &TrackParams,
+) -> Result<StageFit> {
+    let t0 = Instant::now();
+    let k = basis.len();
+    let diag = scan.mesh.bounds().diagonal();
+    let samples = farthest_point_sample(rest, params.samples);
+    let own_border = neutral.border_vertices();
+    let cen = samples.iter().map(|&v| rest[v as usize]).sum::<DVec3>() / samples.len().max(1) as f64;
+    let (mut c, mut s) = (vec![0.0; k], init);
+    let mut report = TrackStage {
+        stage,
+        modes: k,
+        iterations: 0,
+        stop: StageStop::MaxIterations,
+        accepted: 0,
+        samples: samples.len(),
+        texture_matches: 0,
+        rmse_abs: [f64::NAN; 2],
+        seconds: 0.0,
+    };
+    let mut prev = f64::INFINITY;
+    for it in 0..params.max_iterations {
+        let shape = basis.apply(rest, &c);
+        let model: Vec<DVec3> = shape.iter().map(|&p| s.apply(p)).collect();
+        let normals = neutral.vertex_normals_at(&model);
+        let (mut rows, rmse) = plane_rows(&samples, &model, &normals, &own_border, &s, scan, params, diag);
+        report.accepted = rows.len();
+        if it == 0 {
+            report.rmse_abs[0] = rmse;
+        }
+        report.rmse_abs[1] = rmse;
+        report.iterations = it + 1;
+        if rows.len() < k.max(8) {
+            return Err(Error::numerical(format!("tracking ({stage})"), format!("only {} of {} samples found the scan", rows.len(), samples.len())));
+        }
+        let reg = (params.initial_regularization * params.regularization_decay.powi(it as i32)).max(params.regularization);
+        if reg <= params.regularization && (prev - rmse).abs() <= params.rmse_epsilon * rmse {
+            report.stop = StageStop::Converged;
+            break;
+        }
+        prev = rmse;
+        if let Some(t) = texture.filter(|_| params.texture_weight > 0.0) {
+            let before = rows.len();
+            rows.extend(texture_rows(t, &model, &s, track, params.texture_weight, diag));
+            report.texture_matches = rows.len() - before;
+        }
+        let step = solve_step(&rows, &shape, basis, &c, cen, reg)?;
+        for j in 0..k {
+            c[j] += step[j];
+        }
+        let omega = DVec3::new(step[k], step[k + 1], step[k + 2]);
+        let tau = DVec3::new(step[k + 3], step[k + 4], step[k + 5]);
+        let rot = if omega.length() > 0.0 { DMat3::from_axis_angle(omega.normalize(), omega.length()) } else { DMat3::IDENTITY };
+        // δS(x) = cen + rot·(x − cen) + τ, applied before S.
+        s = s.then_after(&Similarity { rotation: rot, scale: 1.0, translation: cen + tau - rot * cen });
+    }
+    report.seconds = t0.elapsed().as_secs_f64();
+    Ok(StageFit { coefficients: c, scan_from_neutral: s, report })
+}
+
+/// Point-to-plane correspondences of the samples (in the neutral's frame) and their RMSE. Pairs on
+/// the scan's border are rejected (`reject_border`), with `pair_rims` except for the model's own
+/// border vertices.
+#[allow(clippy::too_many_arguments)]
+fn plane_rows(
+    samples: &[u32],
+    model: &[DVec3],
+    normals: &[DVec3],
+    own_border: &[bool],
+    s: &Similarity,
+    scan: &RefineTarget,
+    params: &StageParams,
+    diag: f64,
+) -> (Vec<Row>, f64) {
+    let cos_min = params.max_normal_angle.cos();
+    let gate = params.max_distance * diag;
+    let pairs: Vec<Pair> = samples
+        .par_iter()
+        .map(|&v| pair(model[v as usize], normals[v as usize], scan, gate, cos_min, params.reject_border && !(params.pair_rims && own_border[v as usize])))
+        .collect();
+    let inv = s.inverse();
+    let mut rows = Vec::with_capacity(samples.len());
+    let mut sq = 0.0;
+    for (&v, p) in samples.iter().zip(&pairs) {
+        if let Pair::Ok(q, d, t) = p {
+            rows.push((v, inv.apply(*q), inv.rotate(scan.face_normals[*t as usize]), 1.0));
+            sq += d * d;
+        }
+    }
+    let rmse = if rows.is_empty() { f64::INFINITY } else { (sq / rows.len() as f64).sqrt() };
+    (rows, rmse)
+}
+
+/// Texture matches of the features at the current model (in the neutral's frame): the centroid
+/// of the feature's colour near the model, less its offset in the neutral, when about as much
+/// of that colour is found there as in the neutral.
+fn texture_rows(t: &TextureCue, model: &[DVec3], s: &Similarity, params: &TrackParams, weight: f64, diag: f64) -> Vec<Row> {
+    let inv = s.inverse();
+    let r = params.texture_radius * diag;
+    let found: Vec<Option<Row>> = t
+        .features
+        .par_iter()
+        .map(|f| {
+            let (_, k, centroid) = t.cloud.matching(model[f.vertex as usize], r, f.colour, params.texture_tolerance);
+            let ratio = k as f64 / f.count.max(1) as f64;
+            ((0.5..=2.0).contains(&ratio)).then(|| (f.vertex, inv.apply(centroid) + f.offset, DVec3::ZERO, weight))
+        })
+        .collect();
+    found.into_iter().flatten().collect()
+}
+
+/// One regularised Gauss–Newton step: unknowns [δc (k), ω (3), τ (3)]; the linearised model of
+/// vertex v is x + B δc + ω × (x − cen) + τ.
+fn solve_step(rows: &[Row], shape: &[DVec3], basis: &ShapeBasis, c: &[f64], cen: DVec3, reg: f64) -> Result<Vec<f64>> {
+    let k = basis.len();
+    let unknowns = k + 6;
+    let push = |v: u32, x: DVec3, dir: DVec3, out: &mut Vec<f64>| {
+        out.extend(basis.deltas.iter().map(|d| dir.dot(d[v as usize])));
+        out.extend_from_slice(&(x - cen).cross(dir).to_array());
+        out.extend_from_slice(&dir.to_array());
+    };
+    let (mut a, mut b) = (Vec::with_capacity(3 * rows.len() * unknowns), Vec::with_capacity(3 * rows.len()));
+    for &(v, q, n, w) in rows {
+        let x = shape[v as usize];
+        let sw = w.sqrt();
+        let dirs: &[DVec3] = if n == DVec3::ZERO { &[DVec3::X, DVec3::Y, DVec3::Z] } else { std::slice::from_ref(&n) };
+        for &d in dirs {
+            push(v, x, sw * d, &mut a);
+            b.push(sw * d.dot(q - x));
+        }
+    }
+    let a = DMatrix::from_row_slice(b.len(), unknowns, &a);
+    let at = a.transpose();
+    let mut n = &at * &a;
+    let mut rhs = &at * DVector::from_vec(b);
+    let mu = reg * (0..k).map(|j| n[(j, j)]).sum::<f64>() / k.max(1) as f64;
+    for j in 0..k {
+        n[(j, j)] += mu;
+        rhs[j] -= mu * c[j];
+    }
+    let step =
+        n.cholesky().ok_or_else(|| Error::numerical("tracking", "the normal equations are not positive definite (too few correspondences?)"))?.solve(&rhs);
+    if step.iter().any(|x| !x.is_finite()) {
+        return Err(Error::numerical("tracking", "non-finite step"));
+    }
+    Ok(step.iter().copied().collect())
+}
+
+/// A prior mode's coefficient.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModeWeight {
+    /// Mode name.
+    pub name: String,
+    /// Its coefficient after stage 1.
+    pub weight: f64,
+}
+
+/// What tracking one scan measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrackReport {
+    /// Head motion scan_from_neutral (rigid: the expression model S(N + D) onto the scan).
+    pub scan_from_neutral: Similarity,
+    /// Its rotation angle, radians.
+    pub head_rotation: f64,
+    /// The same in degrees.
+    pub head_rotation_deg: f64,
+    /// How far the head's centre (the fitted neutral's face centroid) moved, scan units.
+    pub head_translation_abs: [f64; 3],
+    /// The stages run, in order.
+    pub stages: Vec<TrackStage>,
+    /// The prior modes stage 1 activated (≥ `active_fraction` of the strongest), strongest first.
+    pub active_modes: Vec<ModeWeight>,
+    /// Texture features of the neutral used (0 without textures).
+    pub texture_features: usize,
+    /// Distance of the tracked face (the neutral's face-area vertices) to the scan, relative to
+    /// the scan's diagonal (`surface_gate`; border triangles excluded).
+    pub surface_error: ErrorStats,
+    /// Fraction of the neutral's face-area vertices that lie on the scan after tracking.
+    pub fitted_fraction: f64,
+    /// Mean length of the expression displacement, neutral-scan units.
+    pub displacement_mean_abs: f64,
+    /// Largest displacement.
+    pub displacement_max_abs: f64,
+    /// False when the scan is rejected (see `warnings`): not the same person, or not tracked.
+    pub accepted: bool,
+    /// Why it was rejected.
+    pub warnings: Vec<String>,
+    /// Seconds for the whole scan.
+    pub seconds: f64,
+}
+
+/// A tracked expression scan.
+#[derive(Debug, Clone)]
+pub struct Tracked {
+    /// The expression displacement of each fitted-neutral vertex, in the neutral scan's frame
+    /// with the head motion removed (a blendshape of the fitted neutral).
+    pub displacement: Vec<DVec3>,
+    /// The expression fit in the scan's own frame: S(N + D).
+    pub positions: Vec<DVec3>,
+    /// What was measured.
+    pub report: TrackReport,
+}
+
+/// Tracks one expression scan from the fitted neutral (see the module doc); `texture` when both
+/// the neutral and this scan are textured.
+pub fn track(source: &TrackSource, scan: &RefineTarget, texture: Option<&TextureCue>, params: &TrackParams) -> Result<Tracked> {
+    let t0 = Instant::now();
+    params.check("track parameters")?;
+    let n = source.neutral.positions.len();
+    if source.face.len() != n {
+        return Err(Error::input("track", format!("face mask of {} vertices for a neutral of {n}", source.face.len())));
+    }
+    let mut stages = Vec::new();
+    let mut rest = source.neutral.positions.clone();
+    let mut s = Similarity::IDENTITY;
+    let mut active_modes = Vec::new();
+    let mut stage = |name, rest: &[DVec3], basis: &ShapeBasis, s: &mut Similarity, p: &StageParams| -> Result<Vec<f64>> {
+        let fit = fit_stage(name, source.neutral, rest, basis, *s, scan, texture, p, params)?;
+        *s = fit.scan_from_neutral;
+        stages.push(fit.report);
+        Ok(fit.coefficients)
+    };
+    match source.prior {
+        Some(prior) => {
+            let c = stage("prior", &rest, prior, &mut s, &params.prior)?;
+            let active = active(prior, &c, params);
+            active_modes = active.iter().map(|&k| ModeWeight { name: prior.names[k].clone(), weight: c[k] }).collect();
+            if params.gain_centres > 0 && !active.is_empty() {
+                // The active modes at their weights are the rest of the gain fit (the weak modes
+                // are dropped: they fit noise); its coefficients are changes of their gains.
+                let mut kept = vec![0.0; prior.len()];
+                active.iter().for_each(|&k| kept[k] = c[k]);
+                rest = prior.apply(&rest, &kept);
+                let gains = gain_basis(source.face, prior, &c, &active, &rest, params.gain_centres);
+                let g = stage("gains", &rest, &gains, &mut s, &params.local)?;
+                rest = gains.apply(&rest, &g);
+            } else {
+                rest = prior.apply(&rest, &c);
+            }
+        }
+        None => {
+            let basis = residual_basis(&rest, source.face, params.residual_centres.max(24));
+            let c = stage("residual", &rest, &basis, &mut s, &params.prior)?;
+            rest = basis.apply(&rest, &c);
+        }
+    }
+    if source.prior.is_some() && params.residual_centres > 0 {
+        let basis = residual_basis(&rest, source.face, params.residual_centres);
+        let c = stage("residual", &rest, &basis, &mut s, &params.local)?;
+        rest = basis.apply(&rest, &c);
+    }
+    let displacement: Vec<DVec3> = rest.iter().zip(&source.neutral.positions).map(|(a, b)| *a - *b).collect();
+    let positions: Vec<DVec3> = rest.iter().map(|&p| s.apply(p)).collect();
+    let mut report = judge(source, scan, params, s, &displacement, &positions, stages, active_modes, t0);
+    report.texture_features = texture.map_or(0, |t| t.features.len());
+    Ok(Tracked { displacement, positions, report })
+}
+
+/// The prior modes that stage 1 activated: mean displacement ≥ `active_fraction` of the strongest
+/// mode's (and > 0), at most `max_active_modes`, strongest first (ties by index).
+fn active(prior: &ShapeBasis, c: &[f64], params: &TrackParams) -> Vec<usize> {
+    let strength: Vec<f64> = prior.deltas.iter().zip(c).map(|(d, &w)| w.abs() * d.iter().map(|v| v.length()).sum::<f64>() / d.len().max(1) as f64).collect();
+    let top = strength.iter().cloned().fold(0.0, f64::max);
+    let mut idx: Vec<usize> = (0..strength.len()).filter(|&k| strength[k] > 0.0 && strength[k] >= params.active_fraction * top).collect();
+    idx.sort_by(|&a, &b| strength[b].total_cmp(&strength[a]).then(a.cmp(&b)));
+    idx.truncate(params.max_active_modes);
+    idx
+}
+
+/// A smooth partition of unity: `m` farthest-point centres among the vertices `among` (all
+/// vertices when `among` is empty), Gaussian weights of width the mean distance between
+/// neighbouring centres, normalised per vertex (computed relative to the nearest centre, so far
+/// vertices do not underflow). Returns `fields[centre][vertex]`.
+pub fn partition_of_unity(positions: &[DVec3], among: &[usize], m: usize) -> Vec<Vec<f64>> {
+    let pts: Vec<DVec3> = if among.is_empty() { positions.to_vec() } else { among.iter().map(|&i| positions[i]).collect() };
+    let centres: Vec<DVec3> = farthest_point_sample(&pts, m.max(1)).into_iter().map(|i| pts[i as usize]).collect();
+    let nearest = |a: usize| centres.iter().enumerate().filter(|(b, _)| *b != a).map(|(_, q)| centres[a].distance(*q)).fold(f64::INFINITY, f64::min);
+    let spacing =
+        if centres.len() > 1 { (0..centres.len()).map(nearest).sum::<f64>() / centres.len() as f64 } else { crate::Aabb::from_points(positions).diagonal() };
+    let inv = 1.0 / (2.0 * spacing * spacing).max(f64::MIN_POSITIVE);
+    let mut fields = vec![vec![0.0; positions.len()]; centres.len()];
+    for (i, p) in positions.iter().enumerate() {
+        let d2: Vec<f64> = centres.iter().map(|c| p.distance_squared(*c)).collect();
+        let lo = d2.iter().cloned().fold(f64::INFINITY, f64::min);
+        let w: Vec<f64> = d2.iter().map(|d| (-(d - lo) * inv).exp()).collect();
+        let sum: f64 = w.iter().sum();
+        for (f, wi) in fields.iter_mut().zip(&w) {
+            f[i] = wi / sum;
+        }
+    }
+    fields
+}
+
+/// The vertices where `delta` moves by at least 5 % of its largest displacement.
+fn support(delta: &[DVec3], face: &[bool]) -> Vec<usize> {
+    let top = delta.iter().map(|d| d.length()).fold(0.0, f64::max);
+    (0..delta.len()).filter(|&i| face[i] && delta[i].length() >= 0.05 * top && top > 0.0).collect()
+}
+
+/// Stage 2's basis: each active prior mode at its stage-1 weight, times each field of a partition
+/// of unity over that mode's own support (so each mode is reshaped at its own scale).
+fn gain_basis(face: &[bool], prior: &ShapeBasis, c: &[f64], active: &[usize], rest: &[DVec3], centres: usize) -> ShapeBasis {
+    let mut out = ShapeBasis::default();
+    for &k in active {
+        let fields = partition_of_unity(rest, &support(&prior.deltas[k], face), centres);
+        for (m, f) in fields.iter().enumerate() {
+            out.names.push(format!("{}:gain{m}", prior.names[k]));
+            out.deltas.push(prior.deltas[k].iter().zip(f).map(|(d, w)| c[k] * w * *d).collect());
+        }
+    }
+    out
+}
+
+/// A free smooth displacement field: three modes (x, y, z) per field of a partition of unity
+/// over the face, each of length 1 % of the face's diagonal at weight 1.
+fn residual_basis(positions: &[DVec3], face: &[bool], centres: usize) -> ShapeBasis {
+    let among: Vec<usize> = (0..positions.len()).filter(|&i| face[i]).collect();
+    let fields = partition_of_unity(positions, &among, centres);
+    let len = 0.01 * crate::Aabb::from_points(positions).diagonal();
+    let mut out = ShapeBasis::default();
+    for (m, f) in fields.iter().enumerate() {
+        for (a, axis) in [DVec3::X, DVec3::Y, DVec3::Z].into_iter().enumerate() {
+            out.names.push(format!("residual{m}:{}", ["x", "y", "z"][a]));
+            out.deltas.push(f.iter().map(|w| len * w * axis).collect());
+        }
+    }
+    out
+}
+
+/// The report of a tracked scan: head motion, surface error, fitted fraction, and whether it is
+/// The report of a tracked scan: head motion, surface error, fitted fraction, and whether it is
+/// accepted.
+#[allow(clippy::too_many_arguments)]
+fn judge(
+    source: &TrackSource,
+    scan: &RefineTarget,
+    params: &TrackParams,
+    s: Similarity,
+    displacement: &[DVec3],
+    positions: &[DVec3],
+    stages: Vec<TrackStage>,
+    active_modes: Vec<ModeWeight>,
+    t0: Instant,
+) -> TrackReport {
+    let diag = scan.mesh.bounds().diagonal();
+    let face_pos: Vec<DVec3> = positions.iter().zip(source.face).filter(|(_, f)| **f).map(|(p, _)| *p).collect();
+    let se = surface_error(&face_pos, scan.bvh, &scan.mesh.triangles, scan.border, params.surface_gate, diag);
+    let on = se.face_area.iter().filter(|&&f| f).count();
+    let fitted_fraction = if face_pos.is_empty() { 0.0 } else { on as f64 / face_pos.len() as f64 };
+    let centre = source.neutral.positions.iter().zip(source.face).filter(|(_, f)| **f).map(|(p, _)| *p).sum::<DVec3>() / face_pos.len().max(1) as f64;
+    let lens: Vec<f64> = displacement.iter().map(|d| d.length()).collect();
+    let mut warnings = Vec::new();
+    if se.stats.count == 0 || se.stats.median > params.max_median_error {
+        warnings.push(format!(
+            "the tracked face lies {:.3} % of the scan's diagonal from it (median; at most {:.3} % accepted): not the same person, or the tracking failed",
+            100.0 * se.stats.median,
+            100.0 * params.max_median_error
+        ));
+    }
+    if fitted_fraction < params.min_fitted_fraction {
+        warnings.push(format!(
+            "only {:.1} % of the neutral's face lies on the scan after tracking (at least {:.0} % needed): not the same face, or the tracking failed",
+            100.0 * fitted_fraction,
+            100.0 * params.min_fitted_fraction
+        ));
+    }
+    let angle = s.angle();
+    TrackReport {
+        scan_from_neutral: s,
+        head_rotation: angle,
+        head_rotation_deg: angle.to_degrees(),
+        head_translation_abs: (s.apply(centre) - centre).to_array(),
+        stages,
+        active_modes,
+        texture_features: 0,
+        surface_error: se.stats,
+        fitted_fraction,
+        displacement_mean_abs: lens.iter().sum::<f64>() / lens.len().max(1) as f64,
+        displacement_max_abs: lens.iter().cloned().fold(0.0, f64::max),
+        accepted: warnings.is_empty(),
+        warnings,
+        seconds: t0.elapsed().as_secs_f64(),
+    }
+}
