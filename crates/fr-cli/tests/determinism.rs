@@ -159,3 +159,26 @@ fn register_texture_retarget_and_animate_are_byte_identical_across_runs_and_thre
             .to_vec()
     });
 }
+
+#[test]
+fn expressions_are_byte_identical_across_runs_and_threads() {
+    let root = scratch("determinism-expressions");
+    let (src, lm) = ict();
+    let session = assets().join("sessions/session_000");
+    let neutral = session.join("neutral/target.obj");
+    // The neutral registered once; each run tracks from it (`--registered`), so this checks the
+    // tracking (the registration is checked above).
+    let reg = root.join("neutral");
+    run("2", &["register", "--quiet", "--src", &st(&src), "--src-landmarks", &st(&lm), "--tgt", &st(&neutral), "--out", &st(&reg)]);
+    let scans: Vec<String> = ["jaw_open", "eyes_closed"].iter().map(|k| format!("{k}={}", st(&session.join(k).join("target.obj")))).collect();
+    assert_deterministic(&root, "expressions", |out| {
+        let mut a: Vec<String> = ["expressions", "--quiet", "--src", &st(&src), "--src-landmarks", &st(&lm), "--neutral", &st(&neutral), "--registered", &st(&reg)]
+            .map(String::from)
+            .to_vec();
+        for s in &scans {
+            a.extend(["--scan".to_string(), s.clone()]);
+        }
+        a.extend(["--out".to_string(), st(out)]);
+        a
+    });
+}

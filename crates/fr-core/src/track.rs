@@ -58,7 +58,7 @@ use crate::{Error, Mesh, Result};
 pub struct StageParams {
     /// Vertices sampled (farthest-point) for the correspondences. Default 1500.
     pub samples: usize,
-    /// Gauss–Newton steps (each with new correspondences). Default 80.
+    /// Gauss–Newton steps (each with new correspondences). Default 40.
     pub max_iterations: usize,
     /// Stop when the correspondence RMSE changes by less than this fraction (once relaxed).
     /// Default 1e-3.
@@ -90,7 +90,7 @@ impl Default for StageParams {
     fn default() -> Self {
         StageParams {
             samples: 1500,
-            max_iterations: 80,
+            max_iterations: 40,
             rmse_epsilon: 1e-3,
             regularization: 1e-3,
             initial_regularization: 1.0,
@@ -731,5 +731,89 @@ fn judge(
         accepted: warnings.is_empty(),
         warnings,
         seconds: t0.elapsed().as_secs_f64(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bvh::Bvh;
+
+    /// A sphere and a two-mode "expression" basis: a bump at the north pole, a dent at the east.
+    fn setup() -> (Mesh, ShapeBasis) {
+        let (p, t) = crate::testing::icosphere(4);
+        let mesh = Mesh::new(p, t);
+        let bump = |c: DVec3, a: f64| mesh.positions.iter().map(|p| a * (-(p.distance_squared(c)) / 0.2).exp() * *p).collect::<Vec<_>>();
+        (mesh.clone(), ShapeBasis { names: vec!["bump".into(), "dent".into()], deltas: vec![bump(DVec3::Z, 0.25), bump(DVec3::X, -0.2)] })
+    }
+
+    fn target_of(mesh: &Mesh, positions: Vec<DVec3>) -> (Mesh, Bvh, Vec<DVec3>, Vec<bool>) {
+        let m = mesh.with_positions(positions);
+        let bvh = Bvh::from_mesh(&m);
+        let n = m.face_normals();
+        let b = m.border_vertices();
+        (m, bvh, n, b)
+    }
+
+    #[test]
+    fn recovers_the_head_motion_and_the_expression() {
+        let (neutral, prior) = setup();
+        let truth = [0.8, 0.0];
+        let motion = Similarity { rotation: DMat3::from_axis_angle(DVec3::new(1.0, -2.0, 0.5).normalize(), 4f64.to_radians()), scale: 1.0, translation: DVec3::new(0.05, -0.02, 0.03) };
+        let expr = prior.apply(&neutral.positions, &truth);
+        let (m, bvh, n, b) = target_of(&neutral, expr.iter().map(|&p| motion.apply(p)).collect());
+        let scan = RefineTarget { mesh: &m, bvh: &bvh, face_normals: &n, border: &b };
+        let face = vec![true; neutral.positions.len()];
+        let source = TrackSource { neutral: &neutral, prior: Some(&prior), face: &face };
+        let t = track(&source, &scan, None, &TrackParams::default()).unwrap();
+        let r = &t.report;
+        let rot_err = Similarity { rotation: r.scan_from_neutral.rotation.transpose() * motion.rotation, ..Similarity::IDENTITY }.angle().to_degrees();
+        assert!(rot_err < 0.05, "rotation {rot_err}° off ({:?})", r.stages);
+        assert!((r.head_rotation_deg - 4.0).abs() < 0.05);
+        let err: f64 = t.displacement.iter().zip(&expr).zip(&neutral.positions).map(|((d, e), p)| (*d - (*e - *p)).length()).sum();
+        let size: f64 = expr.iter().zip(&neutral.positions).map(|(e, p)| (*e - *p).length()).sum();
+        assert!(err < 0.05 * size, "pooled displacement error {}", err / size);
+        assert!(r.accepted && r.warnings.is_empty(), "{:?}", r.warnings);
+        assert_eq!(r.active_modes[0].name, "bump");
+        assert!(r.stages.iter().all(|s| s.iterations > 0));
+        // The fit in the scan's frame lies on the scan.
+        assert!(r.surface_error.median < 1e-3, "{:?}", r.surface_error);
+    }
+
+    #[test]
+    fn another_shape_is_rejected() {
+        let (neutral, prior) = setup();
+        // Not this face: stretched by 25 % along one axis.
+        let (m, bvh, n, b) = target_of(&neutral, neutral.positions.iter().map(|p| DVec3::new(1.25 * p.x, p.y, p.z)).collect());
+        let scan = RefineTarget { mesh: &m, bvh: &bvh, face_normals: &n, border: &b };
+        let face = vec![true; neutral.positions.len()];
+        let source = TrackSource { neutral: &neutral, prior: Some(&prior), face: &face };
+        let t = track(&source, &scan, None, &TrackParams::default()).unwrap();
+        assert!(!t.report.accepted, "{:?}", t.report.surface_error);
+        assert!(!t.report.warnings.is_empty());
+    }
+
+    #[test]
+    fn partitions_of_unity_sum_to_one_and_are_local() {
+        let (neutral, _) = setup();
+        let all: Vec<usize> = (0..neutral.positions.len()).collect();
+        let f = partition_of_unity(&neutral.positions, &all, 12);
+        assert_eq!(f.len(), 12);
+        for i in 0..neutral.positions.len() {
+            let s: f64 = f.iter().map(|g| g[i]).sum();
+            assert!((s - 1.0).abs() < 1e-12);
+        }
+        // Each field is largest near its centre: at most a few fields matter at a vertex.
+        assert!(f.iter().all(|g| g.iter().cloned().fold(0.0, f64::max) > 0.3));
+    }
+
+    #[test]
+    fn bad_parameters_are_refused() {
+        let mut p = TrackParams::default();
+        assert!(p.check("t").is_ok());
+        p.prior.samples = 2;
+        assert!(p.check("t").unwrap_err().to_string().contains("samples"));
+        let p = TrackParams { min_fitted_fraction: 1.5, ..Default::default() };
+        assert!(p.check("t").is_err());
     }
 }
