@@ -367,6 +367,13 @@ fn write_outputs(
 ) -> Result<()> {
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create the output folder {}", args.out.display()))?;
     let mut outputs = vec!["registered.obj".to_string()];
+    if args.registered.is_none() {
+        // What `fr register` wrote for the neutral.
+        outputs.extend(["registered.glb", "landmarks_target.json"].map(String::from));
+    }
+    if args.out.join("texture.png").is_file() && args.texture.texture {
+        outputs.push("texture.png".into());
+    }
     if !targets.is_empty() {
         let morphs = targets.iter().map(|(n, t)| (n.clone(), t.displacement.clone())).collect();
         let texture_png = texture_png(args, fitted)?;
