@@ -172,9 +172,10 @@ fn expressions_are_byte_identical_across_runs_and_threads() {
     run("2", &["register", "--quiet", "--src", &st(&src), "--src-landmarks", &st(&lm), "--tgt", &st(&neutral), "--out", &st(&reg)]);
     let scans: Vec<String> = ["jaw_open", "eyes_closed"].iter().map(|k| format!("{k}={}", st(&session.join(k).join("target.obj")))).collect();
     assert_deterministic(&root, "expressions", |out| {
-        let mut a: Vec<String> = ["expressions", "--quiet", "--src", &st(&src), "--src-landmarks", &st(&lm), "--neutral", &st(&neutral), "--registered", &st(&reg)]
-            .map(String::from)
-            .to_vec();
+        let mut a: Vec<String> =
+            ["expressions", "--quiet", "--src", &st(&src), "--src-landmarks", &st(&lm), "--neutral", &st(&neutral), "--registered", &st(&reg)]
+                .map(String::from)
+                .to_vec();
         for s in &scans {
             a.extend(["--scan".to_string(), s.clone()]);
         }

@@ -759,7 +759,11 @@ mod tests {
     fn recovers_the_head_motion_and_the_expression() {
         let (neutral, prior) = setup();
         let truth = [0.8, 0.0];
-        let motion = Similarity { rotation: DMat3::from_axis_angle(DVec3::new(1.0, -2.0, 0.5).normalize(), 4f64.to_radians()), scale: 1.0, translation: DVec3::new(0.05, -0.02, 0.03) };
+        let motion = Similarity {
+            rotation: DMat3::from_axis_angle(DVec3::new(1.0, -2.0, 0.5).normalize(), 4f64.to_radians()),
+            scale: 1.0,
+            translation: DVec3::new(0.05, -0.02, 0.03),
+        };
         let expr = prior.apply(&neutral.positions, &truth);
         let (m, bvh, n, b) = target_of(&neutral, expr.iter().map(|&p| motion.apply(p)).collect());
         let scan = RefineTarget { mesh: &m, bvh: &bvh, face_normals: &n, border: &b };
