@@ -739,10 +739,11 @@ mod tests {
     use super::*;
     use crate::bvh::Bvh;
 
-    /// A sphere and a two-mode "expression" basis: a bump at the north pole, a dent at the east.
+    /// An ellipsoid with three different axes (so a rotation shows) and a two-mode "expression"
+    /// basis: a bump at the north pole, a dent at the east.
     fn setup() -> (Mesh, ShapeBasis) {
         let (p, t) = crate::testing::icosphere(4);
-        let mesh = Mesh::new(p, t);
+        let mesh = Mesh::new(p.iter().map(|p| DVec3::new(p.x, 0.75 * p.y, 0.55 * p.z)).collect(), t);
         let bump = |c: DVec3, a: f64| mesh.positions.iter().map(|p| a * (-(p.distance_squared(c)) / 0.2).exp() * *p).collect::<Vec<_>>();
         (mesh.clone(), ShapeBasis { names: vec!["bump".into(), "dent".into()], deltas: vec![bump(DVec3::Z, 0.25), bump(DVec3::X, -0.2)] })
     }
@@ -807,8 +808,9 @@ mod tests {
             let s: f64 = f.iter().map(|g| g[i]).sum();
             assert!((s - 1.0).abs() < 1e-12);
         }
-        // Each field is largest near its centre: at most a few fields matter at a vertex.
-        assert!(f.iter().all(|g| g.iter().cloned().fold(0.0, f64::max) > 0.3));
+        // Each field is local: somewhere it is well above the uniform weight.
+        let peaks: Vec<f64> = f.iter().map(|g| g.iter().cloned().fold(0.0, f64::max)).collect();
+        assert!(peaks.iter().all(|&p| p > 2.0 / 12.0), "a field is nowhere twice the uniform weight 1/12: peaks {peaks:?}");
     }
 
     #[test]
