@@ -183,7 +183,8 @@ impl TrackParams {
         if !(0.0..=1.0).contains(&self.active_fraction) || !(0.0..=1.0).contains(&self.min_fitted_fraction) || !(0.0..=1.0).contains(&self.texture_rarity) {
             return bad("active_fraction, min_fitted_fraction and texture_rarity must be in [0, 1]".into());
         }
-        if !(self.surface_gate > 0.0) || !(self.max_median_error > 0.0) || !(self.texture_radius > 0.0) || !(self.texture_tolerance > 0.0) {
+        let positive = [self.surface_gate, self.max_median_error, self.texture_radius, self.texture_tolerance].iter().all(|&x| x > 0.0);
+        if !positive {
             return bad("surface_gate, max_median_error, texture_radius and texture_tolerance must be > 0".into());
         }
         if self.gain_centres > 200 || self.residual_centres > 200 || self.max_active_modes > 64 {
