@@ -14,6 +14,7 @@ use clap::{Parser, Subcommand};
 mod animate;
 mod batch;
 mod common;
+mod expressions;
 mod register;
 mod texture;
 
@@ -62,6 +63,11 @@ enum Command {
     /// Register every job of a manifest (CSV or JSONL) into OUT/<id>/, as `fr register` would;
     /// OUT/batch.jsonl records how each job ended. Finished jobs are skipped on a rerun.
     Batch(batch::BatchArgs),
+    /// A person's own blendshapes from an expression session: register the neutral scan (or
+    /// reuse --registered), track each --scan NAME=SCAN from the neutral fit (head motion, then
+    /// the expression), write DIR/blendshapes.glb (one morph target per scan on the fitted
+    /// neutral), DIR/registered.obj, DIR/NAME/registered.obj and DIR/report.json.
+    Expressions(expressions::ExpressionsArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -102,6 +108,7 @@ fn output_locations(command: &Command) -> Vec<common::Watched> {
         Command::Register(a) => vec![Watched::dir(&a.out)],
         Command::Demo(d) => vec![Watched::dir(&d.out)],
         Command::Texture(a) => vec![Watched::dir(&a.out)],
+        Command::Expressions(a) => vec![Watched::dir(&a.out)],
         Command::TrainMarkers(a) => vec![file(&a.out)],
         Command::Animate(a) => std::iter::once(file(&a.out)).chain(a.obj_frames.as_deref().map(Watched::dir)).collect(),
         Command::Retarget(a) => std::iter::once(file(&a.out)).chain(a.obj_frames.as_deref().map(Watched::dir)).collect(),
@@ -144,6 +151,7 @@ fn main() -> ExitCode {
         Command::Retarget(a) => animate::retarget(&a, started),
         Command::Texture(a) => texture::run(&a, started),
         Command::Batch(a) => batch::run(&a, started),
+        Command::Expressions(a) => expressions::run(&a, started),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
