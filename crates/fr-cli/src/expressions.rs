@@ -11,8 +11,8 @@ use fr_core::Mesh;
 use fr_core::animation::{RetargetParams, RetargetReport, retarget};
 use fr_core::basis::ShapeBasis;
 use fr_core::bvh::Bvh;
-use fr_core::io;
 use fr_core::correspondence::SurfaceTarget;
+use fr_core::io;
 use fr_core::texture::{RgbaImage, SurfaceColour};
 use fr_core::track::{ColourCloud, Feature, TextureCue, TrackParams, TrackReport, TrackSource, texture_features, track};
 use serde::Serialize;
@@ -253,7 +253,9 @@ fn neutral_fit(args: &ExpressionsArgs, source: &Mesh, limits: &io::Limits, start
                 mode: crate::register::ModeArg::Refined,
                 out: args.out.clone(),
                 config: None,
-                no_prior: false,
+                // The tracker's own prior (the blendshapes) starts from a neutral fitted without
+                // the face prior: with it the tracked lids do not close (see the closing note).
+                no_prior: true,
                 prior_cache: None,
                 quiet: true,
                 texture: args.texture.clone(),

@@ -193,7 +193,8 @@ pub fn run(args: &TextureArgs, started: Instant) -> Result<()> {
         Some(p) => Some(io::load_texture(&TextureRef::File(p.clone()), &limits)?),
         None => None,
     };
-    let prepared = job::prepare_texture(&target, &args.tgt, args.allow_missing_texture, || fallback)?;
+    let prepared =
+        job::prepare_texture(&target, &args.tgt, args.allow_missing_texture, || fallback).with_context(|| format!("texture of {}", args.tgt.display()))?;
     let read_seconds = t_read.elapsed().as_secs_f64();
 
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create the output folder {}", args.out.display()))?;

@@ -45,8 +45,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::basis::ShapeBasis;
-use crate::metrics::{ErrorStats, surface_error};
 use crate::correspondence::{Gates, Pair, SurfaceTarget, pair};
+use crate::metrics::{ErrorStats, surface_error};
 use crate::rigid::Similarity;
 use crate::spatial::{PointTree, farthest_point_sample};
 use crate::texture::SurfaceColour;

@@ -301,7 +301,9 @@ pub fn run(r: &Request, progress: fr_core::Progress) -> Result<PathBuf, String> 
     };
     let input = RegisterInput { source: &source, source_landmarks: &source_landmarks, target: &target, target_landmarks: target_landmarks.as_deref(), names };
     let t_reg = Instant::now();
-    let reg = fr_core::pipeline::register(&input, &RegisterParams::default(), Some(progress)).map_err(e)?;
+    let params = RegisterParams::default();
+    let basis = fr_core::io::job::default_basis(params.mode, &source, &source_landmarks).map_err(e)?;
+    let reg = fr_core::pipeline::register_with_basis(&input, (!basis.is_empty()).then_some(&basis), &params, Some(progress)).map_err(e)?;
     let register_seconds = t_reg.elapsed().as_secs_f64();
     let t_write = Instant::now();
     std::fs::create_dir_all(&r.out).map_err(|err| format!("cannot create the output folder {}: {err}", r.out.display()))?;

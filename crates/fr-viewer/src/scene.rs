@@ -738,7 +738,10 @@ impl Scene {
                     }
                 };
                 let input = RegisterInput { source: &source, source_landmarks: &sl, target: &target, target_landmarks: Some(&tl), names };
-                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| fr_core::pipeline::register(&input, &params, Some(&progress))));
+                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    let basis = fr_core::io::job::default_basis(params.mode, &source, &sl)?;
+                    fr_core::pipeline::register_with_basis(&input, (!basis.is_empty()).then_some(&basis), &params, Some(&progress))
+                }));
                 let r = match r {
                     Ok(r) => r.map_err(|e| e.to_string()),
                     Err(_) => Err("the refinement panicked".to_string()),

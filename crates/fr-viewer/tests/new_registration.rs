@@ -111,7 +111,9 @@ fn dropped_files_register_and_open_like_the_pipeline() {
     let tl = fr_core::io::read_target_landmarks(d.join("target_landmarks.json")).unwrap();
     let names = InputNames { source: "s".into(), source_landmarks: "sl".into(), target: "t".into(), target_landmarks: Some("tl".into()) };
     let input = RegisterInput { source: &source, source_landmarks: &sl, target: &target, target_landmarks: Some(&tl), names };
-    let reg = fr_core::pipeline::register(&input, &RegisterParams::default(), None).unwrap();
+    // What `fr register` does by default: the built-in face prior in refined mode.
+    let basis = fr_core::io::job::default_basis(RegisterParams::default().mode, &source, &sl).unwrap();
+    let reg = fr_core::pipeline::register_with_basis(&input, Some(&basis), &RegisterParams::default(), None).unwrap();
     assert_eq!(scene.fitted.positions, reg.fitted.positions, "fitted vertices equal the pipeline's");
     assert_eq!(scene.target_landmarks, reg.target_landmarks);
     assert_eq!(serde_json::to_value(scene.register_params().unwrap()).unwrap(), serde_json::to_value(RegisterParams::default()).unwrap());
@@ -286,7 +288,9 @@ fn ict_face_onto_a_bundled_scan_from_dropped_files() {
     let tl = fr_core::io::read_target_landmarks(&tlp).unwrap();
     let names = InputNames { source: "s".into(), source_landmarks: "sl".into(), target: "t".into(), target_landmarks: Some("tl".into()) };
     let input = RegisterInput { source: &source, source_landmarks: &sl, target: &target, target_landmarks: Some(&tl), names };
-    let reg = fr_core::pipeline::register(&input, &RegisterParams::default(), None).unwrap();
+    // What `fr register` does by default: the built-in face prior in refined mode.
+    let basis = fr_core::io::job::default_basis(RegisterParams::default().mode, &source, &sl).unwrap();
+    let reg = fr_core::pipeline::register_with_basis(&input, Some(&basis), &RegisterParams::default(), None).unwrap();
     assert_eq!(scene.fitted.positions.len(), 9409);
     assert_eq!(scene.fitted.positions, reg.fitted.positions, "fitted vertices equal the pipeline's");
     assert!(!case.join("target_fr").exists(), "nothing written into the assets");

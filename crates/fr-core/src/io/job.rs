@@ -144,18 +144,42 @@ pub fn read_job_inputs(files: &RegisterFiles, out: Option<&Path>) -> Result<JobI
 
 /// The shape basis the fit uses: the `src_basis` files', else the built-in prior carried onto
 /// the source (refined mode, unless switched off).
-pub fn choose_basis(files: &RegisterFiles, mode: Mode, source: &Mesh, source_landmarks: &[SourceLandmark], basis: ShapeBasis) -> Result<(ShapeBasis, PriorSection)> {
+pub fn choose_basis(
+    files: &RegisterFiles,
+    mode: Mode,
+    source: &Mesh,
+    source_landmarks: &[SourceLandmark],
+    basis: ShapeBasis,
+) -> Result<(ShapeBasis, PriorSection)> {
+    prior_basis(files.prior, files.prior_cache.clone(), mode, source, source_landmarks, basis)
+}
+
+/// The basis `fr register` fits by default (no `--src-basis`, no `--no-prior`, the default
+/// cache): the built-in prior on `source` in refined mode, none in seed mode. What the viewer's
+/// registrations use, so they give `fr register`'s results.
+pub fn default_basis(mode: Mode, source: &Mesh, source_landmarks: &[SourceLandmark]) -> Result<ShapeBasis> {
+    Ok(prior_basis(true, None, mode, source, source_landmarks, ShapeBasis::default())?.0)
+}
+
+fn prior_basis(
+    prior: bool,
+    cache: Option<PathBuf>,
+    mode: Mode,
+    source: &Mesh,
+    source_landmarks: &[SourceLandmark],
+    basis: ShapeBasis,
+) -> Result<(ShapeBasis, PriorSection)> {
     if !basis.is_empty() {
         return Ok((basis, PriorSection { used: "src_basis", reason: Some("--src-basis given: it replaces the built-in prior".into()), builtin: None }));
     }
     if mode == Mode::Seed {
         return Ok((basis, PriorSection::none("mode seed: landmarks + TPS only")));
     }
-    if !files.prior {
+    if !prior {
         return Ok((basis, PriorSection::none("--no-prior")));
     }
     let prior = super::prior::builtin_prior()?;
-    let cache = files.prior_cache.clone().or_else(super::prior::default_cache_dir);
+    let cache = cache.or_else(super::prior::default_cache_dir);
     let (basis, origin) = super::prior::source_prior(&prior, source, source_landmarks, &Default::default(), cache.as_deref())?;
     Ok((basis, PriorSection { used: "builtin", reason: None, builtin: Some(origin) }))
 }
