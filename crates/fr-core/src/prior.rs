@@ -167,10 +167,15 @@ impl FacePrior {
         let linear = similarity.scale * similarity.rotation;
         let diag = source.bounds().diagonal();
         let (r0, r1) = (params.full_weight_distance * diag, params.zero_weight_distance.max(params.full_weight_distance) * diag);
-        let hits: Vec<(u32, DVec3, f64)> = source
+        // Per source vertex: the closest point's triangle and barycentrics on the fitted template,
+        // the mode weight there, and the distance (relative to the source diagonal).
+        let hits: Vec<(u32, DVec3, f64, f64)> = source
             .positions
             .par_iter()
-            .map(|&p| bvh.closest_point(p, f64::INFINITY).map_or((0, DVec3::ZERO, 0.0), |h| (h.triangle, h.barycentric, weight(h.distance, r0, r1))))
+            .map(|&p| {
+                bvh.closest_point(p, f64::INFINITY)
+                    .map_or((0, DVec3::ZERO, 0.0, f64::INFINITY), |h| (h.triangle, h.barycentric, weight(h.distance, r0, r1), h.distance / diag))
+            })
             .collect();
         let deltas = self
             .basis
@@ -178,7 +183,7 @@ impl FacePrior {
             .par_iter()
             .map(|mode| {
                 hits.iter()
-                    .map(|&(t, b, w)| {
+                    .map(|&(t, b, w, _)| {
                         let [i, j, k] = fitted.triangles[t as usize];
                         let d = b.x * mode[i as usize] + b.y * mode[j as usize] + b.z * mode[k as usize];
                         round_f32(w * (linear * d))
@@ -186,8 +191,7 @@ impl FacePrior {
                     .collect()
             })
             .collect();
-        let mut dist: Vec<f64> =
-            source.positions.par_iter().map(|&p| bvh.closest_point(p, f64::INFINITY).map_or(f64::INFINITY, |h| h.distance / diag)).collect();
+        let mut dist: Vec<f64> = hits.iter().map(|h| h.3).collect();
         dist.sort_by(f64::total_cmp);
         let q = |f: f64| dist.get(((dist.len() as f64 - 1.0) * f).round() as usize).copied().unwrap_or(0.0);
         let report = TransferReport {
