@@ -38,11 +38,6 @@ pub fn dedup_chain(parts: &[String]) -> String {
     out
 }
 
-/// An error and its causes on one line ([`dedup_chain`] of the chain's messages as they are).
-pub fn error_chain_line(e: &anyhow::Error) -> String {
-    dedup_chain(&e.chain().map(|c| c.to_string()).collect::<Vec<_>>())
-}
-
 /// Threads rayon uses (`RAYON_NUM_THREADS`, else the available parallelism).
 pub fn rayon_threads() -> usize {
     std::env::var("RAYON_NUM_THREADS").ok().and_then(|s| s.parse().ok()).unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))

@@ -12,7 +12,9 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 mod animate;
+mod batch;
 mod common;
+mod expressions;
 // One nested `if let` in the progress callback (clippy's `collapsible_if`): register.rs is being
 // rewritten for the output-folder module (issue 13); collapse it there and drop this allow.
 #[allow(clippy::collapsible_if)]
@@ -61,6 +63,14 @@ enum Command {
     /// seam-aware padding). Writes DIR/texture.png, DIR/texture_coverage.png, a textured
     /// DIR/registered.obj (+ .mtl) and DIR/registered.glb, and DIR/report.json.
     Texture(texture::TextureArgs),
+    /// Register every job of a manifest (CSV or JSONL) into OUT/<id>/, as `fr register` would;
+    /// OUT/batch.jsonl records how each job ended. Finished jobs are skipped on a rerun.
+    Batch(batch::BatchArgs),
+    /// A person's own blendshapes from an expression session: register the neutral scan (or
+    /// reuse --registered), track each --scan NAME=SCAN from the neutral fit (head motion, then
+    /// the expression), write DIR/blendshapes.glb (one morph target per scan on the fitted
+    /// neutral), DIR/registered.obj, DIR/NAME/registered.obj and DIR/report.json.
+    Expressions(expressions::ExpressionsArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -101,9 +111,11 @@ fn output_locations(command: &Command) -> Vec<common::Watched> {
         Command::Register(a) => vec![Watched::dir(&a.out)],
         Command::Demo(d) => vec![Watched::dir(&d.out)],
         Command::Texture(a) => vec![Watched::dir(&a.out)],
+        Command::Expressions(a) => vec![Watched::dir(&a.out)],
         Command::TrainMarkers(a) => vec![file(&a.out)],
         Command::Animate(a) => std::iter::once(file(&a.out)).chain(a.obj_frames.as_deref().map(Watched::dir)).collect(),
         Command::Retarget(a) => std::iter::once(file(&a.out)).chain(a.obj_frames.as_deref().map(Watched::dir)).collect(),
+        Command::Batch(a) => batch::watched(a),
     }
 }
 
@@ -141,6 +153,8 @@ fn main() -> ExitCode {
         Command::Animate(a) => animate::animate(&a, started),
         Command::Retarget(a) => animate::retarget(&a, started),
         Command::Texture(a) => texture::run(&a, started),
+        Command::Batch(a) => batch::run(&a, started),
+        Command::Expressions(a) => expressions::run(&a, started),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -198,6 +212,8 @@ fn demo(d: &DemoArgs, started: Instant) -> Result<()> {
         mode: d.mode,
         out: d.out.clone(),
         config: None,
+        no_prior: false,
+        prior_cache: None,
         quiet: false,
         texture: texture::TextureOpts { texture: !d.no_texture, ..Default::default() },
     };

@@ -13,10 +13,12 @@
 //! | [`spatial`] | k-d tree over points (kiddo) |
 //! | [`bvh`] | BVH over triangles: closest points and ray casts |
 //! | [`rigid`] | SVD rigid / similarity fit (Kabsch, Umeyama) |
+//! | [`correspondence`] | gated closest-point pairs on a target surface (basis fit, refinement) |
 //! | [`icp`] | point-to-point ICP with PCL's stopping criteria |
 //! | [`align`] | initial alignment, from landmarks or fully automatic |
 //! | [`landmarks`] | landmark sets and the regional-ICP landmark search |
 //! | [`basis`] | fitting the source's linear shape basis (identity modes, blendshapes) to the target |
+//! | [`prior`] | the face prior: a template's modes carried onto any source topology |
 //! | [`tps`] | thin-plate spline φ(r) = r: fit by dense LU, warp, Jacobian |
 //! | [`refine`] | dense non-rigid refinement after the landmark TPS |
 //! | [`texture`] | texture transfer: per-vertex UV transfer and texture map synthesis |
@@ -24,6 +26,7 @@
 //! | [`mvc`] | mean value coordinates of region interiors w.r.t. their boundary loops |
 //! | [`animation`] | regions, marker training, markers → boundary → interior, retargeting |
 //! | [`pipeline`] | the stages composed, with documented parameters |
+//! | [`track`] | expression scans tracked from the fitted neutral: a person's own blendshapes |
 //!
 //! The layers these modules form and which way their imports run are in the repository's
 //! `ARCHITECTURE.md` (checked by `tests/layers.rs` of this crate).
@@ -54,15 +57,18 @@ pub mod batch;
 pub mod bvh;
 pub mod clean;
 mod cpu;
+pub mod correspondence;
 pub mod error;
 pub mod icp;
 pub mod io;
+pub mod job;
 pub mod landmarks;
 pub mod lu;
 pub mod mesh;
 pub mod metrics;
 pub mod mvc;
 pub mod pipeline;
+pub mod prior;
 pub mod refine;
 pub mod rigid;
 pub mod spatial;
@@ -71,6 +77,7 @@ mod testing;
 pub mod texture;
 pub mod topology;
 pub mod tps;
+pub mod track;
 
 pub use error::{Error, Result};
 pub use mesh::{Aabb, Mesh, TextureRef, UvChannel};

@@ -14,10 +14,11 @@ use crate::align::{self, AlignParams, Alignment};
 use crate::basis::{self, BasisFit, BasisParams, ShapeBasis};
 use crate::bvh::Bvh;
 use crate::clean::{self, CleanParams, CleanReport};
+use crate::correspondence::SurfaceTarget;
 use crate::icp::{self, Cloud, IcpParams, IcpTarget};
 use crate::landmarks::{self, LandmarkMatch, LandmarkSearchParams, SourceLandmark, TargetLandmark};
 use crate::metrics::{self, ErrorStats};
-use crate::refine::{self, RefineParams, RefineStage, RefineTarget};
+use crate::refine::{self, Anchor, RefineParams, RefineStage};
 use crate::spatial::PointTree;
 use crate::tps::Tps;
 use crate::{Error, Mesh, Progress, Result};
@@ -267,6 +268,9 @@ pub struct RegisterReport {
     pub timings: Vec<Timing>,
     /// What was skipped and why.
     pub skipped: Vec<Skipped>,
+    /// What the run could not decide or vouch for (e.g. an ambiguous automatic alignment), one
+    /// sentence each; the CLI prints them on stderr.
+    pub warnings: Vec<String>,
 }
 
 /// The result of a registration.
@@ -385,7 +389,13 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
 
     clock.start("alignment");
     let alignment = if given.is_empty() {
-        align::automatic(source, &align::AlignTarget { mesh: target, tree: &tree, normals: &search_normals, border: &search_border }, &params.align)?
+        let lm: Vec<u32> = input.source_landmarks.iter().map(|l| l.vertex).collect();
+        align::automatic_checked(
+            source,
+            &lm,
+            &align::AlignTarget { mesh: target, tree: &tree, normals: &search_normals, border: &search_border },
+            &params.align,
+        )?
     } else {
         let what = names.target_landmarks.clone().unwrap_or_default();
         let (s, d): (Vec<DVec3>, Vec<DVec3>) =
@@ -406,6 +416,11 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
             runner_up_score: 0.0,
             icp: Some(r),
             stage_seconds: [0.0, 0.0],
+            check_seconds: 0.0,
+            widened: false,
+            candidates: Vec::new(),
+            decision: "from the given target landmarks".into(),
+            warnings: Vec::new(),
         }
     };
     clock.stop("alignment");
@@ -438,12 +453,18 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
         clock.stop("landmarks");
 
         // The rest shape the TPS starts from: the source, or the source plus its fitted basis.
-        let rt = RefineTarget { mesh: target, bvh: &bvh, face_normals: &face_normals, border: &border };
+        let rt = SurfaceTarget { mesh: target, bvh: &bvh, face_normals: &face_normals, border: &border };
         let (rest, basis_fit) = match basis {
             Some(b) if params.mode == Mode::Refined => {
                 clock.start("basis_fit");
-                let lm_pairs: Vec<(u32, DVec3)> = matches.iter().filter(|m| m.given).map(|m| (m.vertex, m.target.point())).collect();
-                let fit = basis::fit_basis(source, b, &lm_pairs, target_from_source, &rt, &params.basis)?;
+                let lm_pairs: Vec<(u32, DVec3, f64)> = matches
+                    .iter()
+                    .map(|m| (m.vertex, m.target.point(), if m.given { 1.0 } else { params.basis.searched_landmark_weight * m.confidence }))
+                    .filter(|l| l.2 > 0.0)
+                    .collect();
+                let init =
+                    if params.basis.init_from_landmarks { landmark_similarity(source, &matches).unwrap_or(target_from_source) } else { target_from_source };
+                let fit = basis::fit_basis(source, b, &lm_pairs, init, &rt, &params.basis)?;
                 let rest = source.with_positions(b.apply(&source.positions, &fit.coefficients));
                 clock.stop("basis_fit");
                 if !params.basis_landmark_search {
@@ -492,8 +513,8 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
             }
             Mode::Refined => {
                 clock.start("refine");
-                let lm_pairs: Vec<(u32, DVec3)> = matches.iter().map(|m| (m.vertex, m.target.point())).collect();
-                let r = refine::refine(rest, &seed_positions, &lm_pairs, &rt, &params.refine)?;
+                let anchors: Vec<Anchor> = matches.iter().map(|m| Anchor { vertex: m.vertex, target: m.target.point(), given: m.given }).collect();
+                let r = refine::refine(rest, &seed_positions, &anchors, &rt, &params.refine)?;
                 clock.stop("refine");
                 let e = metrics::surface_error(&r.tps_positions, &bvh, &target.triangles, &border, params.face_gate, diag);
                 (r.positions, r.stages, Some(e.stats))
@@ -531,6 +552,7 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
         });
     }
     let searched: Vec<&LandmarkMatch> = matches.iter().filter(|m| !m.given).collect();
+    let alignment_warnings = alignment.warnings.clone();
     let landmark_summary = LandmarkSummary {
         given: matches.len() - searched.len(),
         searched: searched.len(),
@@ -565,6 +587,7 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
         face_area_vertices: err.stats.count,
         timings: clock.timings,
         skipped,
+        warnings: alignment_warnings,
     };
     Ok(Registration {
         fitted: source.with_positions(positions),
@@ -574,6 +597,15 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
         face_area: err.face_area,
         report,
     })
+}
+
+/// The similarity that best maps the source's landmark vertices onto their matches (at least 4).
+fn landmark_similarity(source: &Mesh, matches: &[LandmarkMatch]) -> Option<crate::rigid::Similarity> {
+    if matches.len() < 4 {
+        return None;
+    }
+    let (s, d): (Vec<DVec3>, Vec<DVec3>) = matches.iter().map(|m| (source.positions[m.vertex as usize], m.target.point())).unzip();
+    crate::rigid::umeyama(&s, &d, None).ok()
 }
 
 /// One match per source landmark, in the source's order: given positions where the user gave
