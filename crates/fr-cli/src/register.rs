@@ -119,7 +119,11 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
     let progress = move |stage: &str, done: u64, total: u64| {
         if let Ok(b) = bar_ref.lock() {
             if let Some(b) = b.as_ref() {
-                b.set_message(if done < total { format!("{stage}…") } else { format!("{stage} done") });
+                b.set_message(match (done, total) {
+                    (d, t) if d >= t => format!("{stage} done"),
+                    (0, _) => format!("{stage}…"),
+                    (d, t) => format!("{stage} {d}/{t}…"),
+                });
             }
         }
     };

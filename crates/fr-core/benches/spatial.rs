@@ -100,7 +100,16 @@ fn real_faces(c: &mut Criterion) {
     });
     g.throughput(Throughput::Elements(lms.len() as u64));
     g.bench_function("regional_landmark_search_ict_on_lee", |b| {
-        b.iter(|| landmarks::search(&src, black_box(&aligned), &lms, &tree, &normals, &border, &bvh, &params.landmark_search).unwrap())
+        b.iter(|| {
+            landmarks::search(
+                &src,
+                black_box(&aligned),
+                &lms,
+                &landmarks::SearchTarget { tree: &tree, normals: &normals, border: &border, bvh: &bvh },
+                &params.landmark_search,
+            )
+            .unwrap()
+        })
     });
     g.finish();
 }

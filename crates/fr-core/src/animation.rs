@@ -678,6 +678,36 @@ pub fn face_error(face: &[u32], predicted: &[Vec<DVec3>], truth: &[Vec<DVec3>]) 
     }
 }
 
+/// The ridge λ chosen by k-fold cross-validation over `params.ridge_lambdas` (relative to the
+/// mean squared marker displacement): every candidate's held-out boundary error, and the best.
+fn ridge_cross_validation(u: &DMatrix<f64>, v: &DMatrix<f64>, params: &TrainParams) -> Result<(Vec<CvPoint>, CvPoint)> {
+    let f = u.ncols();
+    let k = params.folds.min(f);
+    let scale = (u * u.transpose()).trace() / u.nrows() as f64;
+    // Per fold: the training part's U Uᵀ and U Vᵀ once, then every λ.
+    let mut sums = vec![(0.0, 0.0); params.ridge_lambdas.len()];
+    for fold in 0..k {
+        let tr: Vec<usize> = (0..f).filter(|&i| params.fold_layout.fold(i, k, f) != fold).collect();
+        let te: Vec<usize> = (0..f).filter(|&i| params.fold_layout.fold(i, k, f) == fold).collect();
+        let (utr, ute, vte) = (u.select_columns(&tr), u.select_columns(&te), v.select_columns(&te));
+        let (g, rhs) = (&utr * utr.transpose(), &utr * v.select_columns(&tr).transpose());
+        for (li, &rel) in params.ridge_lambdas.iter().enumerate() {
+            let b = ridge_solve(&g, &rhs, rel * scale)?;
+            let (ee, dd) = boundary_error(&(&b * &ute), &vte);
+            sums[li].0 += ee;
+            sums[li].1 += dd;
+        }
+    }
+    let cv: Vec<CvPoint> = params
+        .ridge_lambdas
+        .iter()
+        .zip(&sums)
+        .map(|(&rel, &(e, d))| CvPoint { lambda_rel: rel, lambda_abs: rel * scale, cv_relative: if d > 0.0 { e / d } else { 0.0 } })
+        .collect();
+    let best = cv.iter().min_by(|a, b| a.cv_relative.total_cmp(&b.cv_relative)).copied().ok_or_else(|| Error::numerical("markers", "no λ candidate"))?;
+    Ok((cv, best))
+}
+
 /// Trains a marker rig on example frames.
 ///
 /// `train_frames` and `test_frames` are displacement fields (frame − rest, one entry per rest
@@ -722,29 +752,7 @@ pub fn train(
 
     // Ridge with λ by k-fold CV.
     let f = train_frames.len();
-    let k = params.folds.min(f);
-    let scale = (&u * u.transpose()).trace() / u.nrows() as f64;
-    // Per fold: the training part's U Uᵀ and U Vᵀ once, then every λ.
-    let mut sums = vec![(0.0, 0.0); params.ridge_lambdas.len()];
-    for fold in 0..k {
-        let tr: Vec<usize> = (0..f).filter(|&i| params.fold_layout.fold(i, k, f) != fold).collect();
-        let te: Vec<usize> = (0..f).filter(|&i| params.fold_layout.fold(i, k, f) == fold).collect();
-        let (utr, ute, vte) = (u.select_columns(&tr), u.select_columns(&te), v.select_columns(&te));
-        let (g, rhs) = (&utr * utr.transpose(), &utr * v.select_columns(&tr).transpose());
-        for (li, &rel) in params.ridge_lambdas.iter().enumerate() {
-            let b = ridge_solve(&g, &rhs, rel * scale)?;
-            let (ee, dd) = boundary_error(&(&b * &ute), &vte);
-            sums[li].0 += ee;
-            sums[li].1 += dd;
-        }
-    }
-    let cv: Vec<CvPoint> = params
-        .ridge_lambdas
-        .iter()
-        .zip(&sums)
-        .map(|(&rel, &(e, d))| CvPoint { lambda_rel: rel, lambda_abs: rel * scale, cv_relative: if d > 0.0 { e / d } else { 0.0 } })
-        .collect();
-    let best = cv.iter().min_by(|a, b| a.cv_relative.total_cmp(&b.cv_relative)).copied().ok_or_else(|| Error::numerical("markers", "no λ candidate"))?;
+    let (cv, best) = ridge_cross_validation(&u, &v, params)?;
     let ridge = ridge_map(&u, &v, best.lambda_abs)?;
 
     let mut rig = Rig {

@@ -193,7 +193,6 @@ pub fn fit_basis(
     let mut iterations = 0;
     let mut accepted = 0;
     let mut prev = f64::INFINITY;
-    let unknowns = k + 7;
     for it in 0..params.max_iterations.max(1) {
         let shape = basis.apply(&source.positions, &c);
         let model: Vec<DVec3> = shape.iter().map(|&p| s.apply(p)).collect();
@@ -228,42 +227,7 @@ pub fn fit_basis(
         prev = r;
         used.extend(landmarks.iter().map(|&(v, q, w)| (v, inv.apply(q), DVec3::ZERO, w * params.landmark_weight)));
 
-        // Rows: n·(…) for samples, then 3 point-to-point rows per pair, all in the source frame.
-        // Unknowns [δc (k), ω (3), τ (3), σ]; the linearised model of vertex v is
-        // x + B δc + ω × (x − cen) + τ + σ (x − cen).
-        let row = |v: u32, x: DVec3, dir: DVec3, out: &mut Vec<f64>| {
-            for d in &basis.deltas {
-                out.push(dir.dot(d[v as usize]));
-            }
-            let xc = x - cen;
-            out.extend_from_slice(&xc.cross(dir).to_array()); // dir·(ω × xc) = ω·(xc × dir)
-            out.extend_from_slice(&dir.to_array());
-            out.push(dir.dot(xc));
-        };
-        let mut a: Vec<f64> = Vec::with_capacity(4 * used.len() * unknowns);
-        let mut b: Vec<f64> = Vec::with_capacity(4 * used.len());
-        for &(v, q, n, w) in &used {
-            let x = shape[v as usize];
-            if n != DVec3::ZERO {
-                row(v, x, n, &mut a);
-                b.push(n.dot(q - x));
-            }
-            if w <= 0.0 {
-                continue;
-            }
-            let sw = w.sqrt();
-            for axis in [DVec3::X, DVec3::Y, DVec3::Z] {
-                row(v, x, sw * axis, &mut a);
-                b.push(sw * axis.dot(q - x));
-            }
-        }
-        let rows = b.len();
-        let a = DMatrix::from_row_slice(rows, unknowns, &a);
-        let b = DVector::from_vec(b);
-        // Aᵀ as a matrix of its own, so the product goes through the blocked GEMM.
-        let at = a.transpose();
-        let mut n = &at * &a;
-        let mut rhs = &at * &b;
+        let (mut n, mut rhs) = normal_equations(basis, &shape, &used, cen);
         let trace_c: f64 = (0..k).map(|j| n[(j, j)]).sum();
         let reg = (params.initial_regularization * params.regularization_decay.powi(it as i32)).max(params.regularization);
         let mu = reg * trace_c / k.max(1) as f64;
@@ -281,16 +245,61 @@ pub fn fit_basis(
         for j in 0..k {
             c[j] += step[j];
         }
-        let omega = DVec3::new(step[k], step[k + 1], step[k + 2]);
-        let tau = DVec3::new(step[k + 3], step[k + 4], step[k + 5]);
-        let sigma = step[k + 6];
-        let rot = if omega.length() > 0.0 { glam::DMat3::from_axis_angle(omega.normalize(), omega.length()) } else { glam::DMat3::IDENTITY };
-        let scale = (1.0 + sigma).max(0.5);
-        // δS(x) = cen + scale·rot·(x − cen) + τ
-        let delta = Similarity { rotation: rot, scale, translation: cen + tau - scale * (rot * cen) };
-        s = s.then_after(&delta);
+        s = s.then_after(&similarity_step(&step, k, cen));
     }
     Ok(BasisFit { names: basis.names.clone(), coefficients: c, target_from_source: s, iterations, stop, accepted, samples: n_s, rmse_abs: rmse })
+}
+
+/// The Gauss-Newton normal equations `(AᵀA, Aᵀb)` of one basis-fit step. Rows: n·(…) for
+/// samples (`used`: vertex, target point and normal in the source frame (zero normal for a
+/// landmark), point-to-point weight), then 3 point-to-point rows per weighted pair. Unknowns
+/// [δc (k), ω (3), τ (3), σ]; the linearised model of vertex v is
+/// x + B δc + ω × (x − cen) + τ + σ (x − cen), x = `shape[v]`.
+fn normal_equations(basis: &ShapeBasis, shape: &[DVec3], used: &[(u32, DVec3, DVec3, f64)], cen: DVec3) -> (DMatrix<f64>, DVector<f64>) {
+    let unknowns = basis.len() + 7;
+    let row = |v: u32, x: DVec3, dir: DVec3, out: &mut Vec<f64>| {
+        for d in &basis.deltas {
+            out.push(dir.dot(d[v as usize]));
+        }
+        let xc = x - cen;
+        out.extend_from_slice(&xc.cross(dir).to_array()); // dir·(ω × xc) = ω·(xc × dir)
+        out.extend_from_slice(&dir.to_array());
+        out.push(dir.dot(xc));
+    };
+    let mut a: Vec<f64> = Vec::with_capacity(4 * used.len() * unknowns);
+    let mut b: Vec<f64> = Vec::with_capacity(4 * used.len());
+    for &(v, q, n, w) in used {
+        let x = shape[v as usize];
+        if n != DVec3::ZERO {
+            row(v, x, n, &mut a);
+            b.push(n.dot(q - x));
+        }
+        if w <= 0.0 {
+            continue;
+        }
+        let sw = w.sqrt();
+        for axis in [DVec3::X, DVec3::Y, DVec3::Z] {
+            row(v, x, sw * axis, &mut a);
+            b.push(sw * axis.dot(q - x));
+        }
+    }
+    let rows = b.len();
+    let a = DMatrix::from_row_slice(rows, unknowns, &a);
+    let b = DVector::from_vec(b);
+    // Aᵀ as a matrix of its own, so the product goes through the blocked GEMM.
+    let at = a.transpose();
+    (&at * &a, &at * &b)
+}
+
+/// The similarity update of a step's rigid and scale unknowns (ω, τ, σ after the `k` basis
+/// coefficients): δS(x) = cen + scale·rot·(x − cen) + τ.
+fn similarity_step(step: &DVector<f64>, k: usize, cen: DVec3) -> Similarity {
+    let omega = DVec3::new(step[k], step[k + 1], step[k + 2]);
+    let tau = DVec3::new(step[k + 3], step[k + 4], step[k + 5]);
+    let sigma = step[k + 6];
+    let rot = if omega.length() > 0.0 { glam::DMat3::from_axis_angle(omega.normalize(), omega.length()) } else { glam::DMat3::IDENTITY };
+    let scale = (1.0 + sigma).max(0.5);
+    Similarity { rotation: rot, scale, translation: cen + tau - scale * (rot * cen) }
 }
 
 #[cfg(test)]

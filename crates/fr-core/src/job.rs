@@ -10,7 +10,7 @@ use serde::Serialize;
 
 use crate::basis::ShapeBasis;
 use crate::landmarks::{SourceLandmark, TargetLandmark};
-use crate::pipeline::{self, InputNames, RegisterInput, RegisterParams, Registration};
+use crate::pipeline::{self, InputNames, PreparedTarget, RegisterInput, RegisterParams, Registration};
 use crate::texture::{self, SynthesizedTexture, TextureParams, TextureReport, TextureTarget};
 use crate::{Mesh, Progress, Result};
 
@@ -74,9 +74,21 @@ pub fn texture_fitted(
     params: &TextureParams,
 ) -> Result<(TextureSection, SynthesizedTexture)> {
     let t0 = Instant::now();
-    let tt = TextureTarget::new(target, target_name)?;
-    let vertex = texture::transfer_vertex_uvs(fitted, &tt, &params.cast)?;
-    let synth = texture::synthesize_texture(fitted, &tt, image, fallback, params)?;
+    texture_on(fitted, &TextureTarget::new(target, target_name)?, image, image_name, fallback, params, t0)
+}
+
+/// [`texture_fitted`] onto a prepared transfer target (`t0`: when the step started).
+fn texture_on(
+    fitted: &Mesh,
+    tt: &TextureTarget,
+    image: &RgbaImage,
+    image_name: &str,
+    fallback: Option<&RgbaImage>,
+    params: &TextureParams,
+    t0: Instant,
+) -> Result<(TextureSection, SynthesizedTexture)> {
+    let vertex = texture::transfer_vertex_uvs(fitted, tt, &params.cast)?;
+    let synth = texture::synthesize_texture(fitted, tt, image, fallback, params)?;
     let section = TextureSection {
         status: "textured",
         reason: None,
@@ -179,14 +191,24 @@ pub fn run(inputs: &JobInputs, progress: Option<Progress>) -> Result<JobResult> 
     };
     let t_reg = Instant::now();
     let basis = (!inputs.basis.is_empty()).then_some(&inputs.basis);
-    let registration = pipeline::register_with_basis(&input, basis, &inputs.params, progress)?;
+    // The scan is prepared once: the registration's BVH also serves the texture transfer when
+    // cleaning left the scan as it was (else the transfer indexes the scan as read).
+    pipeline::check_inputs(&input, basis, &inputs.params)?;
+    let prepared = PreparedTarget::new(&inputs.target, &inputs.names.target, &inputs.params, progress)?;
+    let registration = pipeline::register_prepared(&input, &prepared, basis, &inputs.params, progress)?;
     let register_seconds = t_reg.elapsed().as_secs_f64();
     let t_tex = Instant::now();
     let (texture, images) = match &inputs.texture {
         None => (None, None),
         Some((TextureInput::Skipped(reason), params)) => (Some(TextureSection::skipped(reason.clone(), params.clone())), None),
         Some((TextureInput::Ready { image, name, fallback }, params)) => {
-            let (s, synth) = texture_fitted(&registration.fitted, &inputs.target, &inputs.names.target, image, name, fallback.as_ref(), params)?;
+            let unchanged = prepared.mesh.positions == inputs.target.positions && prepared.mesh.triangles == inputs.target.triangles;
+            let tt = if unchanged {
+                TextureTarget::with_bvh(&inputs.target, &inputs.names.target, &prepared.bvh)?
+            } else {
+                TextureTarget::new(&inputs.target, &inputs.names.target)?
+            };
+            let (s, synth) = texture_on(&registration.fitted, &tt, image, name, fallback.as_ref(), params, t_tex)?;
             (Some(s), Some(synth))
         }
     };

@@ -183,25 +183,34 @@ pub struct RegionStep {
     pub icp: IcpResult,
 }
 
+/// The scan as the landmark search sees it: the vertices its regional ICPs pair with (all of the
+/// target's, or an even subset of a dense scan) and the surface its matches snap to.
+#[derive(Clone, Copy)]
+pub struct SearchTarget<'a> {
+    /// k-d tree over the paired vertices.
+    pub tree: &'a PointTree,
+    /// Their unit normals.
+    pub normals: &'a [DVec3],
+    /// Whether each is on the target's border.
+    pub border: &'a [bool],
+    /// BVH over the target's triangles.
+    pub bvh: &'a Bvh,
+}
+
 /// The method's landmark correspondence: for each source landmark, rigid-ICP a region of source
 /// vertices around it against the target, shrinking the region step by step; the match is the
 /// closest point on the target *surface* to the regionally aligned landmark. With
 /// `second_radii`, the search runs again from the source bent onto the first matches.
 ///
-/// `aligned` are the source positions under the initial alignment (target frame); `tree`
-/// indexes the target vertices with `target_normals`; `bvh` is over the target triangles.
-#[allow(clippy::too_many_arguments)]
+/// `aligned` are the source positions under the initial alignment (target frame).
 pub fn search(
     source: &Mesh,
     aligned: &[DVec3],
     landmarks: &[SourceLandmark],
-    tree: &PointTree,
-    target_normals: &[DVec3],
-    target_border: &[bool],
-    bvh: &Bvh,
+    target: &SearchTarget,
     params: &LandmarkSearchParams,
 ) -> Result<Vec<LandmarkMatch>> {
-    let first = search_once(source, aligned, landmarks, tree, target_normals, target_border, bvh, params)?;
+    let first = search_once(source, aligned, landmarks, target, params)?;
     if params.second_radii.is_empty() || landmarks.len() < 4 {
         return Ok(first);
     }
@@ -213,7 +222,7 @@ pub fn search(
     };
     let bent = bend.warp(aligned);
     let second = LandmarkSearchParams { radii: params.second_radii.clone(), second_radii: Vec::new(), ..params.clone() };
-    let mut out = search_once(source, &bent, landmarks, tree, target_normals, target_border, bvh, &second)?;
+    let mut out = search_once(source, &bent, landmarks, target, &second)?;
     // Moves are reported from the globally aligned landmark; the first search's regions first.
     for (m, f) in out.iter_mut().zip(first) {
         m.moved_abs = m.target.point().distance(aligned[m.vertex as usize]);
@@ -225,17 +234,14 @@ pub fn search(
 }
 
 /// One regional search from `aligned` with `params.radii`.
-#[allow(clippy::too_many_arguments)]
 fn search_once(
     source: &Mesh,
     aligned: &[DVec3],
     landmarks: &[SourceLandmark],
-    tree: &PointTree,
-    target_normals: &[DVec3],
-    target_border: &[bool],
-    bvh: &Bvh,
+    target: &SearchTarget,
     params: &LandmarkSearchParams,
 ) -> Result<Vec<LandmarkMatch>> {
+    let SearchTarget { tree, normals: target_normals, border: target_border, bvh } = *target;
     let normals = source.vertex_normals_at(aligned);
     let face = crate::Aabb::from_points(aligned).diagonal();
     let src_tree = PointTree::new(aligned);

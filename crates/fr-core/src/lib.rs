@@ -56,8 +56,8 @@ pub mod basis;
 pub mod batch;
 pub mod bvh;
 pub mod clean;
-mod cpu;
 pub mod correspondence;
+mod cpu;
 pub mod error;
 pub mod icp;
 pub mod io;
@@ -82,9 +82,10 @@ pub mod track;
 pub use error::{Error, Result};
 pub use mesh::{Aabb, Mesh, TextureRef, UvChannel};
 
-/// Reports progress of long work: `(stage, done, total)`, from one thread at a time. Today only
-/// [`pipeline::register`] calls it, once as each stage starts (`done = 0, total = 1`) and once
-/// as it ends (`1, 1`), stage names as in the report's timings; no stage reports finer counts.
+/// Reports progress of long work: `(stage, done, total)`, from one thread at a time.
+/// [`pipeline::register`] calls it once as each stage starts (`done = 0, total = 1`) and once as
+/// it ends (`1, 1`), stage names as in the report's timings; within the `refine` stage the
+/// refinement reports `("refine", k, n)` as each of its `n` stages ends ([`refine::refine`]).
 pub type Progress<'a> = &'a (dyn Fn(&str, u64, u64) + Sync);
 
 /// fr-core's version, written into reports.

@@ -12,11 +12,11 @@ use serde::Serialize;
 
 use crate::align::{self, AlignParams, Alignment};
 use crate::basis::{self, BasisFit, BasisParams, ShapeBasis};
-use crate::bvh::Bvh;
+use crate::bvh::{Bvh, ClosestPoint};
 use crate::clean::{self, CleanParams, CleanReport};
 use crate::correspondence::SurfaceTarget;
 use crate::icp::{self, Cloud, IcpParams, IcpTarget};
-use crate::landmarks::{self, LandmarkMatch, LandmarkSearchParams, SourceLandmark, TargetLandmark};
+use crate::landmarks::{self, LandmarkMatch, LandmarkSearchParams, SearchTarget, SourceLandmark, TargetLandmark};
 use crate::metrics::{self, ErrorStats};
 use crate::refine::{self, Anchor, RefineParams, RefineStage};
 use crate::spatial::PointTree;
@@ -290,6 +290,98 @@ pub struct Registration {
     pub report: RegisterReport,
 }
 
+/// The scan prepared once for a registration: cleaned, with the indices every stage borrows
+/// (alignment, ICP, landmark search, basis fit, refinement, the fitting error, and the texture
+/// transfer when cleaning changed nothing).
+pub struct PreparedTarget {
+    /// The cleaned scan: what the registration fits.
+    pub mesh: Mesh,
+    /// What cleaning did.
+    pub cleaning: CleanReport,
+    /// Its bounding-box diagonal D.
+    pub diagonal: f64,
+    /// BVH over its triangles.
+    pub bvh: Bvh,
+    /// Unit face normals.
+    pub face_normals: Vec<DVec3>,
+    /// Border vertices.
+    pub border: Vec<bool>,
+    /// The vertices the alignment's and the landmark search's ICPs pair with: on a dense scan a
+    /// spatially even subset serves them as well and keeps their cost independent of the scan's
+    /// density (surface queries always use the full mesh through the BVH).
+    pub search: SearchCloud,
+    /// Wall times of the preparation's stages (`clean`, `spatial_index`).
+    pub timings: Vec<Timing>,
+}
+
+/// The vertices of [`PreparedTarget::search`].
+pub struct SearchCloud {
+    /// Their positions.
+    pub points: Vec<DVec3>,
+    /// Their unit normals.
+    pub normals: Vec<DVec3>,
+    /// Whether each is on the border.
+    pub border: Vec<bool>,
+    /// k-d tree over `points`.
+    pub tree: PointTree,
+    /// The subset's vertex ids, when it is one (`None`: every vertex).
+    pub subset: Option<Vec<u32>>,
+}
+
+impl PreparedTarget {
+    /// Cleans `target` (named `what`) with `params.clean` and builds its indices; `progress` sees
+    /// the stages `clean` and `spatial_index`.
+    pub fn new(target: &Mesh, what: &str, params: &RegisterParams, progress: Option<Progress>) -> Result<PreparedTarget> {
+        let mut clock = Clock { timings: Vec::new(), t: Instant::now(), progress };
+        clock.start("clean");
+        let cleaned = clean::clean(target, &params.clean, what)?;
+        clock.stop("clean");
+        let mesh = cleaned.mesh;
+        clock.start("spatial_index");
+        let vertex_normals = mesh.vertex_normals();
+        let bvh = Bvh::from_mesh(&mesh);
+        let face_normals = mesh.face_normals();
+        let border = mesh.border_vertices();
+        let subset = (mesh.positions.len() > params.max_search_points).then(|| crate::spatial::voxel_subsample(&mesh.positions, params.max_search_points));
+        let pick = |v: &[DVec3]| -> Vec<DVec3> { subset.as_ref().map_or_else(|| v.to_vec(), |s| s.iter().map(|&i| v[i as usize]).collect()) };
+        let points = pick(&mesh.positions);
+        let normals = pick(&vertex_normals);
+        let search_border: Vec<bool> = subset.as_ref().map_or_else(|| border.clone(), |s| s.iter().map(|&i| border[i as usize]).collect());
+        let tree = PointTree::new(&points);
+        clock.stop("spatial_index");
+        Ok(PreparedTarget {
+            diagonal: mesh.bounds().diagonal(),
+            mesh,
+            cleaning: cleaned.report,
+            bvh,
+            face_normals,
+            border,
+            search: SearchCloud { points, normals, border: search_border, tree, subset },
+            timings: clock.timings,
+        })
+    }
+
+    /// The surface the basis fit and the refinement pair with.
+    pub fn surface(&self) -> SurfaceTarget<'_> {
+        SurfaceTarget { mesh: &self.mesh, bvh: &self.bvh, face_normals: &self.face_normals, border: &self.border }
+    }
+
+    /// The scan as the landmark search sees it.
+    pub fn search_target(&self) -> SearchTarget<'_> {
+        SearchTarget { tree: &self.search.tree, normals: &self.search.normals, border: &self.search.border, bvh: &self.bvh }
+    }
+
+    /// The scan as the ICPs see it.
+    fn icp_target(&self) -> IcpTarget<'_> {
+        IcpTarget { tree: &self.search.tree, normals: Some(&self.search.normals), border: Some(&self.search.border) }
+    }
+
+    /// The fitting error of `positions` on this scan.
+    fn surface_error(&self, positions: &[DVec3], face_gate: f64) -> metrics::SurfaceError {
+        metrics::surface_error(positions, &self.bvh, &self.mesh.triangles, &self.border, face_gate, self.diagonal)
+    }
+}
+
 struct Clock<'a> {
     timings: Vec<Timing>,
     t: Instant,
@@ -320,6 +412,15 @@ pub fn register(input: &RegisterInput, params: &RegisterParams, progress: Option
 /// blendshapes) fitted to the target before the landmark TPS in refined mode: the TPS and the
 /// refinement then start from the source's rest shape plus the fitted basis combination.
 pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, params: &RegisterParams, progress: Option<Progress>) -> Result<Registration> {
+    check_inputs(input, basis, params)?;
+    let target = PreparedTarget::new(input.target, &input.names.target, params, progress)?;
+    register_prepared(input, &target, basis, params, progress)
+}
+
+/// Checks a registration's inputs before any work is done: the meshes, the landmarks (at least
+/// 4 source landmarks for the TPS, not degenerate; given target landmarks matching at least 3 by
+/// name, finite), the basis and the parameters. Errors name the input.
+pub fn check_inputs(input: &RegisterInput, basis: Option<&ShapeBasis>, params: &RegisterParams) -> Result<()> {
     let names = &input.names;
     if let Some(b) = basis {
         b.validate(input.source.positions.len(), "shape basis")?;
@@ -334,95 +435,50 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
         &input.source_landmarks.iter().map(|l| input.source.positions[l.vertex as usize]).collect::<Vec<_>>(),
         &names.source_landmarks,
     )?;
-    let given: HashMap<&str, &TargetLandmark> = match input.target_landmarks {
-        Some(t) => {
-            let what = names.target_landmarks.clone().unwrap_or_else(|| "target landmarks".into());
-            let by_name: HashMap<&str, &TargetLandmark> = t.iter().map(|l| (l.name.as_str(), l)).collect();
-            let matched = input.source_landmarks.iter().filter(|l| by_name.contains_key(l.name.as_str())).count();
-            if matched < 3 {
-                return Err(Error::landmarks(&what, format!("only {matched} of its names match source landmarks; at least 3 are needed")));
-            }
-            if let Some(l) = t.iter().find(|l| !l.point().is_finite()) {
-                return Err(Error::landmarks(&what, format!("landmark {:?} has a non-finite position", l.name)));
-            }
-            by_name
+    if let Some(t) = input.target_landmarks {
+        let what = names.target_landmarks.clone().unwrap_or_else(|| "target landmarks".into());
+        let by_name: HashMap<&str, &TargetLandmark> = t.iter().map(|l| (l.name.as_str(), l)).collect();
+        let matched = input.source_landmarks.iter().filter(|l| by_name.contains_key(l.name.as_str())).count();
+        if matched < 3 {
+            return Err(Error::landmarks(&what, format!("only {matched} of its names match source landmarks; at least 3 are needed")));
         }
-        None => HashMap::new(),
-    };
+        if let Some(l) = t.iter().find(|l| !l.point().is_finite()) {
+            return Err(Error::landmarks(&what, format!("landmark {:?} has a non-finite position", l.name)));
+        }
+    }
+    params.check("registration parameters")
+}
 
-    let mut clock = Clock { timings: Vec::new(), t: Instant::now(), progress };
+/// The given target landmarks by name (empty when none were given).
+fn given_landmarks<'a>(input: &RegisterInput<'a>) -> HashMap<&'a str, &'a TargetLandmark> {
+    input.target_landmarks.map(|t| t.iter().map(|l| (l.name.as_str(), l)).collect()).unwrap_or_default()
+}
+
+/// [`register_with_basis`] on a target already prepared from `input.target` with the same
+/// parameters ([`PreparedTarget::new`]), after [`check_inputs`].
+pub fn register_prepared(
+    input: &RegisterInput,
+    target: &PreparedTarget,
+    basis: Option<&ShapeBasis>,
+    params: &RegisterParams,
+    progress: Option<Progress>,
+) -> Result<Registration> {
+    let given = given_landmarks(input);
+    let mut clock = Clock { timings: target.timings.clone(), t: Instant::now(), progress };
     let mut skipped = Vec::new();
-    let source = input.source;
-    params.check("registration parameters")?;
-    clock.start("clean");
-    let cleaned = clean::clean(input.target, &params.clean, &names.target)?;
-    clock.stop("clean");
-    let target = &cleaned.mesh;
-    let diag = target.bounds().diagonal();
-
-    clock.start("spatial_index");
-    let target_normals = target.vertex_normals();
-    let bvh = Bvh::from_mesh(target);
-    let face_normals = target.face_normals();
-    let border = target.border_vertices();
-    // The alignment's and the landmark search's ICPs pair with target *vertices*: on a dense
-    // scan a spatially even subset serves them as well and keeps their cost independent of the
-    // scan's density (surface queries always use the full mesh through the BVH).
-    let subset = (target.positions.len() > params.max_search_points).then(|| crate::spatial::voxel_subsample(&target.positions, params.max_search_points));
-    let pick = |v: &[DVec3]| -> Vec<DVec3> { subset.as_ref().map_or_else(|| v.to_vec(), |s| s.iter().map(|&i| v[i as usize]).collect()) };
-    let search_points = pick(&target.positions);
-    let search_normals = pick(&target_normals);
-    let search_border: Vec<bool> = subset.as_ref().map_or_else(|| border.clone(), |s| s.iter().map(|&i| border[i as usize]).collect());
-    let tree = PointTree::new(&search_points);
-    if let Some(s) = &subset {
+    if let Some(s) = &target.search.subset {
         skipped.push(Skipped {
             stage: "search_points".into(),
             reason: format!(
                 "the alignment and landmark ICPs used {} of the scan's {} vertices (an even spatial subset; max_search_points {})",
                 s.len(),
-                target.positions.len(),
+                target.mesh.positions.len(),
                 params.max_search_points
             ),
         });
     }
-    clock.stop("spatial_index");
-
     clock.start("alignment");
-    let alignment = if given.is_empty() {
-        let lm: Vec<u32> = input.source_landmarks.iter().map(|l| l.vertex).collect();
-        align::automatic_checked(
-            source,
-            &lm,
-            &align::AlignTarget { mesh: target, tree: &tree, normals: &search_normals, border: &search_border },
-            &params.align,
-        )?
-    } else {
-        let what = names.target_landmarks.clone().unwrap_or_default();
-        let (s, d): (Vec<DVec3>, Vec<DVec3>) =
-            input.source_landmarks.iter().filter_map(|l| given.get(l.name.as_str()).map(|t| (source.positions[l.vertex as usize], t.point()))).unzip();
-        let init = align::from_landmarks(&s, &d, &what)?;
-        let src_normals = source.vertex_normals();
-        let r = icp::icp(
-            Cloud { points: &source.positions, normals: Some(&src_normals), border: Some(&source.border_vertices()) },
-            IcpTarget { tree: &tree, normals: Some(&search_normals), border: Some(&search_border) },
-            init,
-            &params.alignment_icp,
-        )?;
-        Alignment {
-            target_from_source: r.target_from_source,
-            method: "landmarks",
-            hypotheses: 1,
-            score: r.fitness,
-            runner_up_score: 0.0,
-            icp: Some(r),
-            stage_seconds: [0.0, 0.0],
-            check_seconds: 0.0,
-            widened: false,
-            candidates: Vec::new(),
-            decision: "from the given target landmarks".into(),
-            warnings: Vec::new(),
-        }
-    };
+    let alignment = initial_alignment(input, &given, target, params)?;
     clock.stop("alignment");
 
     // Landmarks → TPS (→ refinement). In refined mode the landmark search runs again from the
@@ -431,67 +487,161 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
     let passes = if params.mode == Mode::Refined { params.landmark_passes.max(1) } else { 1 };
     let mut target_from_source = alignment.target_from_source;
     let mut pass_reports = Vec::new();
-    let mut state = None;
+    let mut last = None;
     let basis = basis.filter(|b| !b.is_empty());
     if basis.is_some() && params.mode == Mode::Seed {
         skipped.push(Skipped { stage: "basis_fit".into(), reason: "mode seed: landmarks + TPS only".into() });
     }
-    // The source landmarks without a given target position: the ones to search.
-    let to_search: Vec<SourceLandmark> = input.source_landmarks.iter().filter(|l| !given.contains_key(l.name.as_str())).cloned().collect();
+    let ctx = PassContext { input, given: &given, target, basis, params };
     for pass in 0..passes {
-        let aligned: Vec<DVec3> = source.positions.iter().map(|&p| target_from_source.apply(p)).collect();
+        let r = ctx.run(target_from_source, pass == 0, &mut clock, &mut skipped)?;
+        if pass + 1 < passes {
+            let err = target.surface_error(&r.positions, params.face_gate);
+            let (s, d): (Vec<DVec3>, Vec<DVec3>) =
+                (0..r.positions.len()).filter(|&i| err.face_area[i]).map(|i| (input.source.positions[i], r.positions[i])).unzip();
+            if let Ok(t) = crate::rigid::umeyama(&s, &d, None) {
+                pass_reports.push(PassReport { target_from_source, seed_surface_error: r.seed_error.stats, surface_error: err.stats });
+                target_from_source = t;
+            }
+        }
+        last = Some(r);
+    }
+    let Some(mut last) = last else {
+        return Err(Error::numerical("pipeline", "no pass ran"));
+    };
+    place_output_landmarks(&mut last.matches, &last.positions, &target.bvh);
+    let landmark_summary = summarize_landmarks(&last.matches, target.diagonal);
+
+    clock.start("metrics");
+    let err = target.surface_error(&last.positions, params.face_gate);
+    clock.stop("metrics");
+
+    let source = input.source;
+    let report = RegisterReport {
+        version: crate::VERSION,
+        inputs: input.names.clone(),
+        params: params.clone(),
+        source_vertices: source.positions.len(),
+        source_triangles: source.triangles.len(),
+        target_vertices: input.target.positions.len(),
+        target_triangles: input.target.triangles.len(),
+        cleaning: target.cleaning.clone(),
+        target_diagonal: target.diagonal,
+        warnings: alignment.warnings.clone(),
+        alignment,
+        earlier_passes: pass_reports,
+        final_target_from_source: target_from_source,
+        landmark_summary,
+        landmarks: last.matches.clone(),
+        basis_fit: last.basis_fit,
+        seed_surface_error: last.seed_error.stats,
+        refine_stages: last.refine_stages,
+        refine_tps_surface_error: last.refine_tps_error,
+        surface_error: err.stats,
+        face_area_vertices: err.stats.count,
+        timings: clock.timings,
+        skipped,
+    };
+    Ok(Registration {
+        fitted: source.with_positions(last.positions),
+        seed_positions: last.seed_positions,
+        target_landmarks: last.matches.into_iter().map(|m| m.fitted.unwrap_or(m.target)).collect(),
+        landmark_tps: last.landmark_tps,
+        face_area: err.face_area,
+        report,
+    })
+}
+
+/// The initial alignment: automatic (checked), or from the given target landmarks then ICP.
+fn initial_alignment(input: &RegisterInput, given: &HashMap<&str, &TargetLandmark>, target: &PreparedTarget, params: &RegisterParams) -> Result<Alignment> {
+    let source = input.source;
+    if given.is_empty() {
+        let lm: Vec<u32> = input.source_landmarks.iter().map(|l| l.vertex).collect();
+        let at = align::AlignTarget { mesh: &target.mesh, tree: &target.search.tree, normals: &target.search.normals, border: &target.search.border };
+        return align::automatic_checked(source, &lm, &at, &params.align);
+    }
+    let what = input.names.target_landmarks.clone().unwrap_or_default();
+    let (s, d): (Vec<DVec3>, Vec<DVec3>) =
+        input.source_landmarks.iter().filter_map(|l| given.get(l.name.as_str()).map(|t| (source.positions[l.vertex as usize], t.point()))).unzip();
+    let init = align::from_landmarks(&s, &d, &what)?;
+    let src_normals = source.vertex_normals();
+    let r = icp::icp(
+        Cloud { points: &source.positions, normals: Some(&src_normals), border: Some(&source.border_vertices()) },
+        target.icp_target(),
+        init,
+        &params.alignment_icp,
+    )?;
+    Ok(Alignment {
+        target_from_source: r.target_from_source,
+        method: "landmarks",
+        hypotheses: 1,
+        score: r.fitness,
+        runner_up_score: 0.0,
+        icp: Some(r),
+        stage_seconds: [0.0, 0.0],
+        check_seconds: 0.0,
+        widened: false,
+        candidates: Vec::new(),
+        decision: "from the given target landmarks".into(),
+        warnings: Vec::new(),
+    })
+}
+
+/// What one landmark → (basis) → TPS → refinement pass needs.
+struct PassContext<'a> {
+    input: &'a RegisterInput<'a>,
+    given: &'a HashMap<&'a str, &'a TargetLandmark>,
+    target: &'a PreparedTarget,
+    basis: Option<&'a ShapeBasis>,
+    params: &'a RegisterParams,
+}
+
+/// What one pass produced.
+struct PassResult {
+    matches: Vec<LandmarkMatch>,
+    landmark_tps: Tps,
+    seed_positions: Vec<DVec3>,
+    seed_error: metrics::SurfaceError,
+    positions: Vec<DVec3>,
+    refine_stages: Vec<RefineStage>,
+    refine_tps_error: Option<ErrorStats>,
+    basis_fit: Option<BasisFit>,
+}
+
+impl PassContext<'_> {
+    /// The source landmarks without a given target position: the ones to search.
+    fn to_search(&self) -> Vec<SourceLandmark> {
+        self.input.source_landmarks.iter().filter(|l| !self.given.contains_key(l.name.as_str())).cloned().collect()
+    }
+
+    /// The landmark search from `aligned` (source positions in the target frame) merged with
+    /// the given landmarks.
+    fn landmarks(&self, rest: &Mesh, aligned: &[DVec3], to_search: &[SourceLandmark], clock: &mut Clock) -> Result<Vec<LandmarkMatch>> {
         clock.start("landmarks");
         let found = if to_search.is_empty() {
-            if pass == 0 {
-                skipped.push(Skipped { stage: "landmark_search".into(), reason: "every source landmark has a given target position".into() });
-            }
             Vec::new()
         } else {
-            landmarks::search(source, &aligned, &to_search, &tree, &search_normals, &search_border, &bvh, &params.landmark_search)?
+            landmarks::search(rest, aligned, to_search, &self.target.search_target(), &self.params.landmark_search)?
         };
-        let mut matches = merge_matches(input.source_landmarks, &given, found, &aligned, &bvh)?;
+        let matches = merge_matches(self.input.source_landmarks, self.given, found, aligned, &self.target.bvh)?;
         clock.stop("landmarks");
+        Ok(matches)
+    }
+
+    /// One pass from the similarity `target_from_source`.
+    fn run(&self, target_from_source: crate::rigid::Similarity, first: bool, clock: &mut Clock, skipped: &mut Vec<Skipped>) -> Result<PassResult> {
+        let (source, params) = (self.input.source, self.params);
+        let to_search = self.to_search();
+        if to_search.is_empty() && first {
+            skipped.push(Skipped { stage: "landmark_search".into(), reason: "every source landmark has a given target position".into() });
+        }
+        let aligned: Vec<DVec3> = source.positions.iter().map(|&p| target_from_source.apply(p)).collect();
+        let mut matches = self.landmarks(source, &aligned, &to_search, clock)?;
 
         // The rest shape the TPS starts from: the source, or the source plus its fitted basis.
-        let rt = SurfaceTarget { mesh: target, bvh: &bvh, face_normals: &face_normals, border: &border };
-        let (rest, basis_fit) = match basis {
+        let (rest, basis_fit) = match self.basis {
             Some(b) if params.mode == Mode::Refined => {
-                clock.start("basis_fit");
-                let lm_pairs: Vec<(u32, DVec3, f64)> = matches
-                    .iter()
-                    .map(|m| (m.vertex, m.target.point(), if m.given { 1.0 } else { params.basis.searched_landmark_weight * m.confidence }))
-                    .filter(|l| l.2 > 0.0)
-                    .collect();
-                let init =
-                    if params.basis.init_from_landmarks { landmark_similarity(source, &matches).unwrap_or(target_from_source) } else { target_from_source };
-                let fit = basis::fit_basis(source, b, &lm_pairs, init, &rt, &params.basis)?;
-                let rest = source.with_positions(b.apply(&source.positions, &fit.coefficients));
-                clock.stop("basis_fit");
-                if !params.basis_landmark_search {
-                    // Searched landmarks move to where the fitted model puts their vertices,
-                    // on the surface; given ones stay.
-                    for m in matches.iter_mut().filter(|m| !m.given) {
-                        let p = fit.target_from_source.apply(rest.positions[m.vertex as usize]);
-                        if let Some(h) = bvh.closest_point(p, f64::INFINITY) {
-                            m.moved_abs = h.point.distance(m.target.point());
-                            m.residual_abs = h.distance;
-                            m.target = TargetLandmark {
-                                name: m.name.clone(),
-                                position: h.point.to_array(),
-                                triangle: Some(h.triangle),
-                                barycentric: Some(h.barycentric.to_array()),
-                            };
-                        }
-                    }
-                } else {
-                    if !to_search.is_empty() {
-                        clock.start("landmarks");
-                        let aligned: Vec<DVec3> = rest.positions.iter().map(|&p| fit.target_from_source.apply(p)).collect();
-                        let found = landmarks::search(&rest, &aligned, &to_search, &tree, &search_normals, &search_border, &bvh, &params.landmark_search)?;
-                        matches = merge_matches(input.source_landmarks, &given, found, &aligned, &bvh)?;
-                        clock.stop("landmarks");
-                    }
-                }
+                let (rest, fit) = self.fit_basis(b, &mut matches, target_from_source, &to_search, clock)?;
                 (std::borrow::Cow::Owned(rest), Some(fit))
             }
             _ => (std::borrow::Cow::Borrowed(source), None),
@@ -504,9 +654,9 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
         let landmark_tps = Tps::fit(&src_lm_pts, &lm_dst, params.tps_regularization * source.bounds().diagonal())?;
         let seed_positions = landmark_tps.warp(&rest.positions);
         clock.stop("tps");
-        let seed_err = metrics::surface_error(&seed_positions, &bvh, &target.triangles, &border, params.face_gate, diag);
+        let seed_error = self.target.surface_error(&seed_positions, params.face_gate);
 
-        let (positions, refine_stages, tps_err) = match params.mode {
+        let (positions, refine_stages, refine_tps_error) = match params.mode {
             Mode::Seed => {
                 skipped.push(Skipped { stage: "refine".into(), reason: "mode seed: landmarks + TPS only".into() });
                 (seed_positions.clone(), Vec::new(), None)
@@ -514,89 +664,87 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
             Mode::Refined => {
                 clock.start("refine");
                 let anchors: Vec<Anchor> = matches.iter().map(|m| Anchor { vertex: m.vertex, target: m.target.point(), given: m.given }).collect();
-                let r = refine::refine(rest, &seed_positions, &anchors, &rt, &params.refine)?;
+                let r = refine::refine(rest, &seed_positions, &anchors, &self.target.surface(), &params.refine, clock.progress)?;
                 clock.stop("refine");
-                let e = metrics::surface_error(&r.tps_positions, &bvh, &target.triangles, &border, params.face_gate, diag);
+                let e = self.target.surface_error(&r.tps_positions, params.face_gate);
                 (r.positions, r.stages, Some(e.stats))
             }
         };
-        if pass + 1 < passes {
-            let err = metrics::surface_error(&positions, &bvh, &target.triangles, &border, params.face_gate, diag);
-            let (s, d): (Vec<DVec3>, Vec<DVec3>) = (0..positions.len()).filter(|&i| err.face_area[i]).map(|i| (source.positions[i], positions[i])).unzip();
-            if let Ok(t) = crate::rigid::umeyama(&s, &d, None) {
-                pass_reports.push(PassReport { target_from_source, seed_surface_error: seed_err.stats, surface_error: err.stats });
-                target_from_source = t;
-            }
-        }
-        state = Some((matches, landmark_tps, seed_positions, seed_err, positions, refine_stages, tps_err, basis_fit));
+        Ok(PassResult { matches, landmark_tps, seed_positions, seed_error, positions, refine_stages, refine_tps_error, basis_fit })
     }
-    let Some((mut matches, landmark_tps, seed_positions, seed_err, positions, refine_stages, tps_err, basis_fit)) = state else {
-        return Err(Error::numerical("pipeline", "no pass ran"));
-    };
-    // The output landmarks: given ones as given; searched ones where their vertex ended, on the
-    // target surface (in seed mode that is the searched match itself, which the TPS interpolates).
+
+    /// The shape-basis fit from the landmark matches: the fitted rest shape, and the matches
+    /// updated for it (searched landmarks moved to where the fitted model puts their vertices,
+    /// or searched again from it with `basis_landmark_search`).
+    fn fit_basis(
+        &self,
+        b: &ShapeBasis,
+        matches: &mut Vec<LandmarkMatch>,
+        target_from_source: crate::rigid::Similarity,
+        to_search: &[SourceLandmark],
+        clock: &mut Clock,
+    ) -> Result<(Mesh, BasisFit)> {
+        let (source, params) = (self.input.source, self.params);
+        clock.start("basis_fit");
+        let lm_pairs: Vec<(u32, DVec3, f64)> = matches
+            .iter()
+            .map(|m| (m.vertex, m.target.point(), if m.given { 1.0 } else { params.basis.searched_landmark_weight * m.confidence }))
+            .filter(|l| l.2 > 0.0)
+            .collect();
+        let init = if params.basis.init_from_landmarks { landmark_similarity(source, matches).unwrap_or(target_from_source) } else { target_from_source };
+        let fit = basis::fit_basis(source, b, &lm_pairs, init, &self.target.surface(), &params.basis)?;
+        let rest = source.with_positions(b.apply(&source.positions, &fit.coefficients));
+        clock.stop("basis_fit");
+        if !params.basis_landmark_search {
+            // Searched landmarks move to where the fitted model puts their vertices, on the
+            // surface; given ones stay.
+            for m in matches.iter_mut().filter(|m| !m.given) {
+                let p = fit.target_from_source.apply(rest.positions[m.vertex as usize]);
+                if let Some(h) = self.target.bvh.closest_point(p, f64::INFINITY) {
+                    m.moved_abs = h.point.distance(m.target.point());
+                    m.residual_abs = h.distance;
+                    m.target = on_surface(&m.name, &h);
+                }
+            }
+        } else if !to_search.is_empty() {
+            let aligned: Vec<DVec3> = rest.positions.iter().map(|&p| fit.target_from_source.apply(p)).collect();
+            *matches = self.landmarks(&rest, &aligned, to_search, clock)?;
+        }
+        Ok((rest, fit))
+    }
+}
+
+/// A target landmark named `name` at a closest point.
+fn on_surface(name: &str, h: &ClosestPoint) -> TargetLandmark {
+    TargetLandmark { name: name.to_string(), position: h.point.to_array(), triangle: Some(h.triangle), barycentric: Some(h.barycentric.to_array()) }
+}
+
+/// The output landmarks: given ones as given; searched ones where their vertex ended, on the
+/// target surface (in seed mode that is the searched match itself, which the TPS interpolates).
+fn place_output_landmarks(matches: &mut [LandmarkMatch], positions: &[DVec3], bvh: &Bvh) {
     for m in matches.iter_mut() {
         let p = positions[m.vertex as usize];
         m.fitted = Some(if m.given {
             m.target.clone()
         } else {
             match bvh.closest_point(p, f64::INFINITY) {
-                Some(h) => TargetLandmark {
-                    name: m.name.clone(),
-                    position: h.point.to_array(),
-                    triangle: Some(h.triangle),
-                    barycentric: Some(h.barycentric.to_array()),
-                },
+                Some(h) => on_surface(&m.name, &h),
                 None => m.target.clone(),
             }
         });
     }
+}
+
+/// The landmark stage's summary: counts, the searched landmarks' residuals (relative to `diag`)
+/// and their mean confidence.
+fn summarize_landmarks(matches: &[LandmarkMatch], diag: f64) -> LandmarkSummary {
     let searched: Vec<&LandmarkMatch> = matches.iter().filter(|m| !m.given).collect();
-    let alignment_warnings = alignment.warnings.clone();
-    let landmark_summary = LandmarkSummary {
+    LandmarkSummary {
         given: matches.len() - searched.len(),
         searched: searched.len(),
         residual: metrics::stats(&searched.iter().map(|m| m.residual_abs).collect::<Vec<_>>(), diag),
         mean_confidence: if searched.is_empty() { 1.0 } else { searched.iter().map(|m| m.confidence).sum::<f64>() / searched.len() as f64 },
-    };
-
-    clock.start("metrics");
-    let err = metrics::surface_error(&positions, &bvh, &target.triangles, &border, params.face_gate, diag);
-    clock.stop("metrics");
-
-    let report = RegisterReport {
-        version: crate::VERSION,
-        inputs: names.clone(),
-        params: params.clone(),
-        source_vertices: source.positions.len(),
-        source_triangles: source.triangles.len(),
-        target_vertices: input.target.positions.len(),
-        target_triangles: input.target.triangles.len(),
-        cleaning: cleaned.report,
-        target_diagonal: diag,
-        alignment,
-        earlier_passes: pass_reports,
-        final_target_from_source: target_from_source,
-        landmark_summary,
-        landmarks: matches.clone(),
-        basis_fit,
-        seed_surface_error: seed_err.stats,
-        refine_stages,
-        refine_tps_surface_error: tps_err,
-        surface_error: err.stats,
-        face_area_vertices: err.stats.count,
-        timings: clock.timings,
-        skipped,
-        warnings: alignment_warnings,
-    };
-    Ok(Registration {
-        fitted: source.with_positions(positions),
-        seed_positions,
-        target_landmarks: matches.into_iter().map(|m| m.fitted.unwrap_or(m.target)).collect(),
-        landmark_tps,
-        face_area: err.face_area,
-        report,
-    })
+    }
 }
 
 /// The similarity that best maps the source's landmark vertices onto their matches (at least 4).

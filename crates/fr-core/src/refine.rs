@@ -42,7 +42,7 @@ use serde::Serialize;
 use crate::correspondence::{Gates, Pair, SurfaceTarget, pair};
 use crate::spatial::farthest_point_sample;
 use crate::tps::Tps;
-use crate::{Mesh, Result};
+use crate::{Mesh, Progress, Result};
 
 /// Refinement parameters.
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
@@ -211,12 +211,29 @@ fn undo_folds(mesh: &Mesh, before: &[DVec3], after: &mut [DVec3]) -> usize {
 
 /// Refines `fitted` (the landmark-TPS result, one position per `source` vertex) onto the target.
 /// `anchors` are the landmarks, kept in every stage.
-pub fn refine(source: &Mesh, fitted: &[DVec3], anchors: &[Anchor], target: &SurfaceTarget, params: &RefineParams) -> Result<Refined> {
+///
+/// `progress`, when given, sees `("refine", done, total)` as each of its `total` stages (the TPS
+/// stages, the surface passes, the snap) ends.
+pub fn refine(
+    source: &Mesh,
+    fitted: &[DVec3],
+    anchors: &[Anchor],
+    target: &SurfaceTarget,
+    params: &RefineParams,
+    progress: Option<Progress>,
+) -> Result<Refined> {
     let diag = target.mesh.bounds().diagonal();
     let cos_min = params.max_normal_angle.cos();
     let tps_gates = Gates { distance_abs: params.max_distance * diag, cos_min, reject_border: params.reject_border };
+    let total = (params.regularization.len() + params.projection_passes + usize::from(params.snap)) as u64;
+    let tick = |done: usize| {
+        if let Some(p) = progress {
+            p("refine", done as u64, total);
+        }
+    };
     let mut stages = Vec::new();
     let (tps_positions, last_tps) = tps_stages(source, fitted, anchors, target, &tps_gates, params, &mut stages)?;
+    tick(stages.len());
     let mut x = tps_positions.clone();
     let gates = Gates { distance_abs: params.projection_max_distance * diag, ..tps_gates };
     let smoother = OffsetSmoother::new(source, &x, anchors, params.surface_smoothing * source.bounds().diagonal());
@@ -225,6 +242,7 @@ pub fn refine(source: &Mesh, fitted: &[DVec3], anchors: &[Anchor], target: &Surf
         let (pairs, stage) = surface_pass(source, &mut x, target, &gates, &smoother, params.smoothing_iterations);
         stages.push(stage);
         last_pairs = pairs;
+        tick(stages.len());
     }
     if params.snap {
         let normals = source.vertex_normals_at(&x);
@@ -239,6 +257,7 @@ pub fn refine(source: &Mesh, fitted: &[DVec3], anchors: &[Anchor], target: &Surf
         stage.kept_against_folds = undo_folds(source, &before, &mut x);
         stages.push(stage);
         last_pairs = pairs;
+        tick(stages.len());
     }
     if last_pairs.is_empty() {
         let normals = source.vertex_normals_at(&x);
@@ -474,7 +493,7 @@ mod tests {
         let fitted: Vec<DVec3> = source.positions.iter().map(|p| *p + DVec3::new(0.0, 0.0, 0.1)).collect();
         // Surface passes only (a flat grid has no TPS: its affine part is undetermined).
         let params = RefineParams { regularization: Vec::new(), reject_border: false, max_distance: 0.1, projection_max_distance: 0.1, ..Default::default() };
-        let r = refine(&source, &fitted, &[], &target, &params).unwrap();
+        let r = refine(&source, &fitted, &[], &target, &params, None).unwrap();
         for (p, q) in r.positions.iter().zip(&source.positions) {
             assert!(p.z.abs() < 1e-6, "left {} above the target", p.z);
             assert!((p.truncate() - q.truncate()).length() < 1e-6, "slid by {}", (p.truncate() - q.truncate()).length());

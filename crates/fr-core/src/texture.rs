@@ -191,15 +191,29 @@ impl TargetHit {
 pub struct TextureTarget<'a> {
     mesh: &'a Mesh,
     uv: &'a UvChannel,
-    bvh: Bvh,
+    bvh: std::borrow::Cow<'a, Bvh>,
     face_normals: Vec<DVec3>,
     diagonal: f64,
 }
 
 impl<'a> TextureTarget<'a> {
     /// Prepares `mesh` (named `what` in errors) as a transfer target: builds its BVH.
-    /// Fails when the mesh has no texture coordinates or is invalid.
+    /// Fails when the mesh has no texture coordinates or is invalid ([`TextureTarget::check`]).
     pub fn new(mesh: &'a Mesh, what: &str) -> Result<TextureTarget<'a>> {
+        let uv = Self::check(mesh, what)?;
+        Ok(Self::build(mesh, uv, std::borrow::Cow::Owned(Bvh::from_mesh(mesh))))
+    }
+
+    /// [`TextureTarget::new`] with the BVH already built over `mesh` (e.g. the registration's,
+    /// when cleaning left the scan as it was): `bvh` must index exactly `mesh`'s triangles.
+    pub fn with_bvh(mesh: &'a Mesh, what: &str, bvh: &'a Bvh) -> Result<TextureTarget<'a>> {
+        let uv = Self::check(mesh, what)?;
+        Ok(Self::build(mesh, uv, std::borrow::Cow::Borrowed(bvh)))
+    }
+
+    /// Checks that `mesh` (named `what`) can be a transfer target, without building anything:
+    /// it is valid and has a non-empty texture-coordinate channel (returned).
+    pub fn check(mesh: &'a Mesh, what: &str) -> Result<&'a UvChannel> {
         mesh.validate(what)?;
         let Some(uv) = mesh.uv.as_ref() else {
             return Err(Error::mesh(
@@ -210,7 +224,11 @@ impl<'a> TextureTarget<'a> {
         if uv.coords.is_empty() {
             return Err(Error::mesh(what, "the target has an empty texture-coordinate channel"));
         }
-        Ok(TextureTarget { mesh, uv, bvh: Bvh::from_mesh(mesh), face_normals: mesh.face_normals(), diagonal: mesh.bounds().diagonal() })
+        Ok(uv)
+    }
+
+    fn build(mesh: &'a Mesh, uv: &'a UvChannel, bvh: std::borrow::Cow<'a, Bvh>) -> TextureTarget<'a> {
+        TextureTarget { mesh, uv, bvh, face_normals: mesh.face_normals(), diagonal: mesh.bounds().diagonal() }
     }
 
     /// The target mesh.

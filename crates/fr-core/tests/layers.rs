@@ -187,3 +187,85 @@ fn the_import_parser_reads_groups_paths_and_skips_comments() {
     let got: Vec<String> = imports(&c).into_iter().collect();
     assert_eq!(got, ["bvh", "error", "mesh", "tps"]);
 }
+
+/// Longest function body allowed in fr-core's library code (tests excepted), in lines from the
+/// `fn` line to its closing brace: past it a function reads as a script, not as its steps.
+const MAX_FUNCTION_LINES: usize = 100;
+
+/// Every function of `text` (its code, comments and strings blanked) with its line count: from
+/// a line starting with `fn` (after visibility and qualifiers) to the line closing its body,
+/// braces counted. Stops at a `#[cfg(test)]` line (the test module at the end of a file).
+fn function_lengths(text: &str) -> Vec<(String, usize, usize)> {
+    let lines: Vec<&str> = text.lines().collect();
+    let mut out = Vec::new();
+    let is_fn = |l: &str| {
+        let mut t = l.trim_start();
+        for q in ["pub(crate) ", "pub(super) ", "pub ", "const ", "unsafe ", "async ", "extern \"C\" "] {
+            t = t.strip_prefix(q).unwrap_or(t);
+        }
+        t.strip_prefix("fn ").map(|r| r.chars().take_while(|c| c.is_alphanumeric() || *c == '_').collect::<String>())
+    };
+    let mut i = 0;
+    while i < lines.len() {
+        if lines[i].trim_start().starts_with("#[cfg(test)]") {
+            break;
+        }
+        let Some(name) = is_fn(lines[i]) else {
+            i += 1;
+            continue;
+        };
+        let (mut depth, mut opened, mut j) = (0i64, false, i);
+        while j < lines.len() {
+            for c in lines[j].chars() {
+                match c {
+                    '{' => {
+                        depth += 1;
+                        opened = true;
+                    }
+                    '}' => depth -= 1,
+                    ';' if !opened && depth == 0 => break, // a declaration without a body
+                    _ => {}
+                }
+            }
+            if (opened && depth <= 0) || (!opened && lines[j].trim_end().ends_with(';')) {
+                break;
+            }
+            j += 1;
+        }
+        if opened {
+            out.push((name, i + 1, j - i + 1));
+        }
+        i += 1;
+    }
+    out
+}
+
+#[test]
+fn no_library_function_is_longer_than_the_limit() {
+    let mut long = Vec::new();
+    let mut seen = 0;
+    for files in modules().values() {
+        for file in files {
+            if file.file_name().is_some_and(|n| n == "tests.rs") || file.components().any(|c| c.as_os_str() == "tests") {
+                continue;
+            }
+            // Brace characters as `char` literals are not braces of the code.
+            let text = code(&std::fs::read_to_string(file).unwrap()).replace("'{'", "' '").replace("'}'", "' '");
+            for (name, line, n) in function_lengths(&text) {
+                seen += 1;
+                if n > MAX_FUNCTION_LINES {
+                    long.push(format!("{}:{line}: `{name}` is {n} lines", file.display()));
+                }
+            }
+        }
+    }
+    assert!(seen > 300, "only {seen} functions found: is the scanner broken?");
+    assert!(long.is_empty(), "functions over {MAX_FUNCTION_LINES} lines:\n{}", long.join("\n"));
+}
+
+#[test]
+fn the_function_scanner_counts_bodies_and_skips_declarations() {
+    let text = "pub fn a() {\n    let x = 1;\n}\nfn b(x: u32) -> u32;\npub(crate) fn c<T>(\n    t: T,\n) -> T {\n    if true { t } else { t }\n}\n#[cfg(test)]\nfn d() {}\n";
+    let got = function_lengths(text);
+    assert_eq!(got, vec![("a".to_string(), 1, 3), ("c".to_string(), 5, 5)]);
+}

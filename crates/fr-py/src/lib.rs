@@ -468,7 +468,7 @@ fn texture_input(
     let fallback = move || source_tex.or_else(|| source.texture.as_ref().and_then(|s| io::load_texture_default(s).ok()));
     let input = match target_tex {
         Some(image) => {
-            fr_core::texture::TextureTarget::new(target, "tgt")?;
+            fr_core::texture::TextureTarget::check(target, "tgt")?;
             TextureInput::Ready { image, name: "tgt (array)".into(), fallback: fallback() }
         }
         None => job::prepare_texture(target, tgt, t.allow_missing, fallback)?,

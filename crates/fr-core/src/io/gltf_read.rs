@@ -527,10 +527,7 @@ impl<'b> Doc<'b> {
     fn load(&self, want_targets: bool) -> Result<Loaded> {
         let max_v = self.limits.max_vertices.min(u32::MAX as u64 - 1);
         let mut positions: Vec<DVec3> = Vec::new();
-        let mut triangles: Vec<[u32; 3]> = Vec::new();
-        let mut coords: Vec<DVec2> = Vec::new();
-        let mut uv_triangles: Vec<[u32; 3]> = Vec::new();
-        let mut all_uv = true;
+        let mut faces = Faces { triangles: Vec::new(), coords: Vec::new(), uv_triangles: Vec::new(), all_uv: true };
         let mut texture: Option<TextureRef> = None;
         let mut glb_vertices: u64 = 0;
         // Per target, per welded vertex; grown instance by instance.
@@ -565,19 +562,10 @@ impl<'b> Doc<'b> {
             let lin = DMat3::from_mat4(world);
             let flip = world.determinant() < 0.0;
             let identity = world == DMat4::IDENTITY;
-            let mut welded: Vec<Option<DVec3>> = vec![None; n_welded];
-            let mut k = 0usize;
-            for p in &prims {
-                for &x in &p.positions {
-                    if let Some(slot) = weld.get(k).and_then(|&w| welded.get_mut(w as usize))
-                        && slot.is_none()
-                    {
-                        *slot = Some(if identity { x } else { world.transform_point3(x) });
-                    }
-                    k += 1;
-                }
-            }
-            positions.extend(welded.into_iter().map(|p| p.unwrap_or(DVec3::ZERO)));
+            positions.extend(first_per_welded(&prims, &weld, n_welded, |p, v| {
+                let x = p.positions[v];
+                if identity { x } else { world.transform_point3(x) }
+            }));
 
             // Morph targets of this instance.
             let counts: Vec<usize> = prims.iter().map(|p| p.targets.len()).collect();
@@ -611,51 +599,24 @@ impl<'b> Doc<'b> {
                     self.limits.max_morph_values,
                 )?;
                 for (ti, d) in deltas.iter_mut().enumerate().take(t) {
-                    let mut part: Vec<Option<DVec3>> = vec![None; n_welded];
-                    let mut k = 0usize;
-                    for p in &prims {
-                        for v in 0..p.positions.len() {
-                            if let Some(slot) = weld.get(k).and_then(|&w| part.get_mut(w as usize))
-                                && slot.is_none()
-                            {
-                                let delta = p.targets.get(ti).and_then(|tv| tv.get(v)).copied().unwrap_or(DVec3::ZERO);
-                                *slot = Some(if identity { delta } else { lin * delta });
-                            }
-                            k += 1;
-                        }
-                    }
-                    d.extend(part.into_iter().map(|x| x.unwrap_or(DVec3::ZERO)));
+                    d.extend(first_per_welded(&prims, &weld, n_welded, |p, v| {
+                        let delta = p.targets.get(ti).and_then(|tv| tv.get(v)).copied().unwrap_or(DVec3::ZERO);
+                        if identity { delta } else { lin * delta }
+                    }));
                 }
             }
 
-            // Triangles and UVs.
             let mut offset = 0usize;
             for p in &prims {
-                let uv_base = coords.len();
-                match &p.uv {
-                    Some(uv) if all_uv => coords.extend_from_slice(uv),
-                    _ => all_uv = false,
-                }
-                for t in &p.triangles {
-                    let w = |i: u32| weld.get(offset + i as usize).map_or(0, |&w| w + base as u32);
-                    let mut tri = [w(t[0]), w(t[1]), w(t[2])];
-                    let mut uvt = [t[0] + uv_base as u32, t[1] + uv_base as u32, t[2] + uv_base as u32];
-                    if flip {
-                        tri.swap(1, 2);
-                        uvt.swap(1, 2);
-                    }
-                    triangles.push(tri);
-                    if all_uv {
-                        uv_triangles.push(uvt);
-                    }
-                }
-                check_limit(self.path, "triangles", triangles.len() as u64, self.limits.max_triangles)?;
+                faces.add(p, &weld[offset.min(weld.len())..], base as u32, flip);
+                check_limit(self.path, "triangles", faces.triangles.len() as u64, self.limits.max_triangles)?;
                 offset += p.positions.len();
                 if texture.is_none() {
                     texture = p.texture.clone();
                 }
             }
         }
+        let Faces { triangles, coords, uv_triangles, all_uv } = faces;
         let uv = (all_uv && !coords.is_empty()).then_some(UvChannel { coords, triangles: uv_triangles });
         let morph = n_targets.map(|t| {
             let names = names.unwrap_or_else(|| (0..t).map(|k| format!("target_{k}")).collect());
@@ -694,6 +655,59 @@ impl<'b> Doc<'b> {
 }
 
 /// Decodes one element's components from little-endian bytes (zeros where `src` is short).
+/// The triangles and texture coordinates of the primitives read so far.
+struct Faces {
+    triangles: Vec<[u32; 3]>,
+    coords: Vec<DVec2>,
+    uv_triangles: Vec<[u32; 3]>,
+    /// Every primitive so far had texture coordinates.
+    all_uv: bool,
+}
+
+impl Faces {
+    /// Adds primitive `p`'s triangles: corner `i` becomes welded vertex `base + weld[i]` (0 when
+    /// `weld` is short), winding flipped with `flip` (a mirroring transform).
+    fn add(&mut self, p: &Prim, weld: &[u32], base: u32, flip: bool) {
+        let uv_base = self.coords.len() as u32;
+        match &p.uv {
+            Some(uv) if self.all_uv => self.coords.extend_from_slice(uv),
+            _ => self.all_uv = false,
+        }
+        for t in &p.triangles {
+            let w = |i: u32| weld.get(i as usize).map_or(0, |&w| w + base);
+            let mut tri = [w(t[0]), w(t[1]), w(t[2])];
+            let mut uvt = [t[0] + uv_base, t[1] + uv_base, t[2] + uv_base];
+            if flip {
+                tri.swap(1, 2);
+                uvt.swap(1, 2);
+            }
+            self.triangles.push(tri);
+            if self.all_uv {
+                self.uv_triangles.push(uvt);
+            }
+        }
+    }
+}
+
+/// One value per welded vertex: `value(primitive, vertex)` of the first primitive vertex welded
+/// to it (`weld` maps the instance's primitive vertices, in order, to welded ids), zero where
+/// none is.
+fn first_per_welded(prims: &[Prim], weld: &[u32], n_welded: usize, value: impl Fn(&Prim, usize) -> DVec3) -> Vec<DVec3> {
+    let mut out: Vec<Option<DVec3>> = vec![None; n_welded];
+    let mut k = 0usize;
+    for p in prims {
+        for v in 0..p.positions.len() {
+            if let Some(slot) = weld.get(k).and_then(|&w| out.get_mut(w as usize))
+                && slot.is_none()
+            {
+                *slot = Some(value(p, v));
+            }
+            k += 1;
+        }
+    }
+    out.into_iter().map(|x| x.unwrap_or(DVec3::ZERO)).collect()
+}
+
 fn decode(comp: ComponentType, normalized: bool, src: &[u8], dst: &mut [f64]) {
     let size = comp.size();
     for (k, d) in dst.iter_mut().enumerate() {

@@ -124,10 +124,86 @@ fn to_raw(v: &Value) -> json::Extras {
 fn glb_bytes(path: &Path, mesh: &Mesh, options: &GlbOptions) -> Result<Vec<u8>> {
     let what = display(path);
     mesh.validate(&what)?;
-    let n = mesh.positions.len();
     let bad = |m: String| Error::input(what.clone(), m);
+    check_options(mesh, options, &bad)?;
+    let n_targets = options.morph_targets.len();
+    let SeamSplit { pairs, isolated, original, indices } = SeamSplit::new(mesh, &bad)?;
+    let n_glb = original.len();
+    let normals = mesh.vertex_normals();
+    let pos_f32: Vec<[f32; 3]> = original.iter().map(|&p| mesh.positions[p as usize].as_vec3().to_array()).collect();
+    let nrm_f32: Vec<[f32; 3]> = original
+        .iter()
+        .map(|&p| {
+            let v = normals[p as usize];
+            if v == DVec3::ZERO { [0.0, 0.0, 1.0] } else { v.as_vec3().normalize_or(glam::Vec3::Z).to_array() }
+        })
+        .collect();
 
-    // Check the options before doing any work.
+    let mut b = Builder { root: Root::default(), bin: Vec::new() };
+    b.root.asset.generator = Some(format!("fr-core {}", crate::VERSION));
+    let mut attributes = BTreeMap::new();
+    let pos_acc = b.vec3(&pos_f32, true);
+    attributes.insert(Checked::Valid(json::mesh::Semantic::Positions), pos_acc);
+    let nrm_acc = b.vec3(&nrm_f32, false);
+    attributes.insert(Checked::Valid(json::mesh::Semantic::Normals), nrm_acc);
+    if let Some(uv) = &mesh.uv {
+        let bytes: Vec<u8> = pairs
+            .iter()
+            .map(|&(t, _)| uv.coords[t as usize])
+            .chain(isolated.iter().map(|_| glam::DVec2::ZERO))
+            .flat_map(|t| [t.x as f32, (1.0 - t.y) as f32])
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        let acc = b.accessor(&bytes, n_glb, ComponentType::F32, Type::Vec2, Some(json::buffer::Target::ArrayBuffer), None);
+        attributes.insert(Checked::Valid(json::mesh::Semantic::TexCoords(0)), acc);
+    }
+    let idx_bytes: Vec<u8> = indices.iter().flat_map(|i| i.to_le_bytes()).collect();
+    let idx_acc = b.accessor(&idx_bytes, indices.len(), ComponentType::U32, Type::Scalar, Some(json::buffer::Target::ElementArrayBuffer), None);
+
+    let mut targets = Vec::with_capacity(n_targets);
+    for (_, d) in &options.morph_targets {
+        let v: Vec<[f32; 3]> = original.iter().map(|&p| d[p as usize].as_vec3().to_array()).collect();
+        let acc = b.vec3(&v, true);
+        targets.push(json::mesh::MorphTarget { positions: Some(acc), normals: None, tangents: None });
+    }
+
+    let material = options.texture_png.as_ref().map(|png| b.material(png));
+
+    let mut extras = json!({ "original_vertex_index": original });
+    if n_targets > 0 {
+        extras["targetNames"] = json!(options.morph_targets.iter().map(|(name, _)| name.as_str()).collect::<Vec<_>>());
+    }
+    let name = options.name.clone().unwrap_or_else(|| "mesh".to_string());
+    let mesh_index = b.root.push(json::Mesh {
+        extensions: None,
+        extras: to_raw(&extras),
+        name: Some(name.clone()),
+        primitives: vec![json::mesh::Primitive {
+            attributes,
+            extensions: None,
+            extras: None,
+            indices: Some(idx_acc),
+            material,
+            mode: Checked::Valid(json::mesh::Mode::Triangles),
+            targets: (n_targets > 0).then_some(targets),
+        }],
+        weights: (n_targets > 0).then(|| vec![0.0; n_targets]),
+    });
+    let node = b.root.push(json::Node { mesh: Some(mesh_index), name: Some(name), ..Default::default() });
+    let scene = b.root.push(json::Scene { extensions: None, extras: None, name: None, nodes: vec![node] });
+    b.root.scene = Some(scene);
+
+    if let Some(a) = &options.animation {
+        b.animation(a, node, n_targets);
+    }
+    b.finish(&bad)
+}
+
+/// Checks the options against `mesh` before any work is done: morph targets one
+/// finite delta per vertex; an animation with targets, increasing finite key times and one
+/// finite weight per target and frame; a texture a PNG on a mesh with UVs.
+fn check_options(mesh: &Mesh, options: &GlbOptions, bad: &dyn Fn(String) -> Error) -> Result<()> {
+    let n = mesh.positions.len();
     for (name, d) in &options.morph_targets {
         if d.len() != n {
             return Err(bad(format!("morph target `{name}` has {} deltas for {n} vertices", d.len())));
@@ -170,126 +246,86 @@ fn glb_bytes(path: &Path, mesh: &Mesh, options: &GlbOptions) -> Result<Vec<u8>> 
             return Err(bad("a texture needs a mesh with UVs".into()));
         }
     }
+    Ok(())
+}
 
-    // Seam split: one GLB vertex per unique (position, uv) pair, ordered by uv index.
-    let mut pairs: Vec<(u32, u32)> = Vec::new(); // (uv index or position index, position index)
-    let corner_pair = |f: usize, k: usize| -> (u32, u32) {
-        let p = mesh.triangles[f][k];
-        match &mesh.uv {
-            Some(uv) => (uv.triangles[f][k], p),
-            None => (p, p),
+/// The seam split: one GLB vertex per unique (position, uv) pair, ordered by uv index, then the
+/// positions no triangle uses (kept, so the vertex count survives the round trip).
+struct SeamSplit {
+    /// (uv index, or position index without UVs; position index) per GLB vertex with a corner.
+    pairs: Vec<(u32, u32)>,
+    /// Positions no triangle uses.
+    isolated: Vec<u32>,
+    /// The position index of every GLB vertex.
+    original: Vec<u32>,
+    /// The triangles' GLB vertex indices.
+    indices: Vec<u32>,
+}
+
+impl SeamSplit {
+    fn new(mesh: &Mesh, bad: &dyn Fn(String) -> Error) -> Result<SeamSplit> {
+        let n = mesh.positions.len();
+        let mut pairs: Vec<(u32, u32)> = Vec::new(); // (uv index or position index, position index)
+        let corner_pair = |f: usize, k: usize| -> (u32, u32) {
+            let p = mesh.triangles[f][k];
+            match &mesh.uv {
+                Some(uv) => (uv.triangles[f][k], p),
+                None => (p, p),
+            }
+        };
+        for f in 0..mesh.triangles.len() {
+            for k in 0..3 {
+                pairs.push(corner_pair(f, k));
+            }
         }
-    };
-    for f in 0..mesh.triangles.len() {
-        for k in 0..3 {
-            pairs.push(corner_pair(f, k));
+        pairs.sort_unstable();
+        pairs.dedup();
+        // Positions no triangle uses are kept too, so the vertex count survives the round trip.
+        let mut used = vec![false; n];
+        for &(_, p) in &pairs {
+            used[p as usize] = true;
         }
-    }
-    pairs.sort_unstable();
-    pairs.dedup();
-    // Positions no triangle uses are kept too, so the vertex count survives the round trip.
-    let mut used = vec![false; n];
-    for &(_, p) in &pairs {
-        used[p as usize] = true;
-    }
-    let isolated: Vec<u32> = (0..n as u32).filter(|&p| !used[p as usize]).collect();
-    let vertex_of: HashMap<(u32, u32), u32> = pairs.iter().enumerate().map(|(i, &k)| (k, i as u32)).collect();
-    let n_glb = pairs.len() + isolated.len();
-    if n_glb > u32::MAX as usize {
-        return Err(bad(format!("{n_glb} vertices after seam splitting: too many for a GLB")));
-    }
-    let original: Vec<u32> = pairs.iter().map(|&(_, p)| p).chain(isolated.iter().copied()).collect();
-
-    let normals = mesh.vertex_normals();
-    let pos_f32: Vec<[f32; 3]> = original.iter().map(|&p| mesh.positions[p as usize].as_vec3().to_array()).collect();
-    let nrm_f32: Vec<[f32; 3]> = original
-        .iter()
-        .map(|&p| {
-            let v = normals[p as usize];
-            if v == DVec3::ZERO { [0.0, 0.0, 1.0] } else { v.as_vec3().normalize_or(glam::Vec3::Z).to_array() }
-        })
-        .collect();
-    let indices: Vec<u32> =
-        (0..mesh.triangles.len()).flat_map(|f| (0..3).map(move |k| (f, k))).map(|(f, k)| vertex_of.get(&corner_pair(f, k)).copied().unwrap_or(0)).collect();
-
-    let mut b = Builder { root: Root::default(), bin: Vec::new() };
-    b.root.asset.generator = Some(format!("fr-core {}", crate::VERSION));
-    let mut attributes = BTreeMap::new();
-    let pos_acc = b.vec3(&pos_f32, true);
-    attributes.insert(Checked::Valid(json::mesh::Semantic::Positions), pos_acc);
-    let nrm_acc = b.vec3(&nrm_f32, false);
-    attributes.insert(Checked::Valid(json::mesh::Semantic::Normals), nrm_acc);
-    if let Some(uv) = &mesh.uv {
-        let bytes: Vec<u8> = pairs
-            .iter()
-            .map(|&(t, _)| uv.coords[t as usize])
-            .chain(isolated.iter().map(|_| glam::DVec2::ZERO))
-            .flat_map(|t| [t.x as f32, (1.0 - t.y) as f32])
-            .flat_map(|x| x.to_le_bytes())
-            .collect();
-        let acc = b.accessor(&bytes, n_glb, ComponentType::F32, Type::Vec2, Some(json::buffer::Target::ArrayBuffer), None);
-        attributes.insert(Checked::Valid(json::mesh::Semantic::TexCoords(0)), acc);
-    }
-    let idx_bytes: Vec<u8> = indices.iter().flat_map(|i| i.to_le_bytes()).collect();
-    let idx_acc = b.accessor(&idx_bytes, indices.len(), ComponentType::U32, Type::Scalar, Some(json::buffer::Target::ElementArrayBuffer), None);
-
-    let mut targets = Vec::with_capacity(n_targets);
-    for (_, d) in &options.morph_targets {
-        let v: Vec<[f32; 3]> = original.iter().map(|&p| d[p as usize].as_vec3().to_array()).collect();
-        let acc = b.vec3(&v, true);
-        targets.push(json::mesh::MorphTarget { positions: Some(acc), normals: None, tangents: None });
-    }
-
-    let material = match &options.texture_png {
-        Some(png) => {
-            let view = b.view(png, None);
-            let image = b.root.push(json::Image {
-                buffer_view: Some(view),
-                mime_type: Some(json::image::MimeType("image/png".to_string())),
-                name: None,
-                uri: None,
-                extensions: None,
-                extras: None,
-            });
-            let sampler = b.root.push(json::texture::Sampler {
-                mag_filter: Some(Checked::Valid(json::texture::MagFilter::Linear)),
-                min_filter: Some(Checked::Valid(json::texture::MinFilter::LinearMipmapLinear)),
-                ..Default::default()
-            });
-            let texture = b.root.push(json::Texture { name: None, sampler: Some(sampler), source: image, extensions: None, extras: None });
-            let mut m = json::Material::default();
-            m.pbr_metallic_roughness.base_color_texture = Some(json::texture::Info { index: texture, tex_coord: 0, extensions: None, extras: None });
-            m.pbr_metallic_roughness.metallic_factor = json::material::StrengthFactor(0.0);
-            Some(b.root.push(m))
+        let isolated: Vec<u32> = (0..n as u32).filter(|&p| !used[p as usize]).collect();
+        let vertex_of: HashMap<(u32, u32), u32> = pairs.iter().enumerate().map(|(i, &k)| (k, i as u32)).collect();
+        let n_glb = pairs.len() + isolated.len();
+        if n_glb > u32::MAX as usize {
+            return Err(bad(format!("{n_glb} vertices after seam splitting: too many for a GLB")));
         }
-        None => None,
-    };
-
-    let mut extras = json!({ "original_vertex_index": original });
-    if n_targets > 0 {
-        extras["targetNames"] = json!(options.morph_targets.iter().map(|(name, _)| name.as_str()).collect::<Vec<_>>());
+        let original: Vec<u32> = pairs.iter().map(|&(_, p)| p).chain(isolated.iter().copied()).collect();
+        let indices: Vec<u32> =
+            (0..mesh.triangles.len()).flat_map(|f| (0..3).map(move |k| (f, k))).map(|(f, k)| vertex_of.get(&corner_pair(f, k)).copied().unwrap_or(0)).collect();
+        Ok(SeamSplit { pairs, isolated, original, indices })
     }
-    let name = options.name.clone().unwrap_or_else(|| "mesh".to_string());
-    let mesh_index = b.root.push(json::Mesh {
-        extensions: None,
-        extras: to_raw(&extras),
-        name: Some(name.clone()),
-        primitives: vec![json::mesh::Primitive {
-            attributes,
+}
+
+impl Builder {
+    /// A material with `png` as its base-colour texture (linear filtering, not metallic).
+    fn material(&mut self, png: &[u8]) -> Index<json::Material> {
+        let b = self;
+        let view = b.view(png, None);
+        let image = b.root.push(json::Image {
+            buffer_view: Some(view),
+            mime_type: Some(json::image::MimeType("image/png".to_string())),
+            name: None,
+            uri: None,
             extensions: None,
             extras: None,
-            indices: Some(idx_acc),
-            material,
-            mode: Checked::Valid(json::mesh::Mode::Triangles),
-            targets: (n_targets > 0).then_some(targets),
-        }],
-        weights: (n_targets > 0).then(|| vec![0.0; n_targets]),
-    });
-    let node = b.root.push(json::Node { mesh: Some(mesh_index), name: Some(name), ..Default::default() });
-    let scene = b.root.push(json::Scene { extensions: None, extras: None, name: None, nodes: vec![node] });
-    b.root.scene = Some(scene);
+        });
+        let sampler = b.root.push(json::texture::Sampler {
+            mag_filter: Some(Checked::Valid(json::texture::MagFilter::Linear)),
+            min_filter: Some(Checked::Valid(json::texture::MinFilter::LinearMipmapLinear)),
+            ..Default::default()
+        });
+        let texture = b.root.push(json::Texture { name: None, sampler: Some(sampler), source: image, extensions: None, extras: None });
+        let mut m = json::Material::default();
+        m.pbr_metallic_roughness.base_color_texture = Some(json::texture::Info { index: texture, tex_coord: 0, extensions: None, extras: None });
+        m.pbr_metallic_roughness.metallic_factor = json::material::StrengthFactor(0.0);
+        b.root.push(m)
+    }
 
-    if let Some(a) = &options.animation {
+    /// The animation `a` of the `n_targets` morph weights of `node`.
+    fn animation(&mut self, a: &MorphAnimation, node: Index<json::Node>, n_targets: usize) {
+        let b = self;
         let times: Vec<f32> = a.times.iter().map(|&t| t as f32).collect();
         let t_bytes: Vec<u8> = times.iter().flat_map(|t| t.to_le_bytes()).collect();
         let (lo, hi) = (times.first().copied().unwrap_or(0.0), times.last().copied().unwrap_or(0.0));
@@ -316,18 +352,22 @@ fn glb_bytes(path: &Path, mesh: &Mesh, options: &GlbOptions) -> Result<Vec<u8>> 
         });
     }
 
-    while !b.bin.len().is_multiple_of(4) {
-        b.bin.push(0);
+    /// The GLB: the buffer padded and declared, the JSON serialised, both chunks assembled.
+    fn finish(self, bad: &dyn Fn(String) -> Error) -> Result<Vec<u8>> {
+        let mut b = self;
+        while !b.bin.len().is_multiple_of(4) {
+            b.bin.push(0);
+        }
+        b.root.push(json::Buffer { byte_length: USize64::from(b.bin.len()), name: None, uri: None, extensions: None, extras: None });
+        let json_bytes = json::serialize::to_vec(&b.root).map_err(|e| bad(format!("cannot serialise glTF JSON: {e}")))?;
+        if json_bytes.len() as u64 + b.bin.len() as u64 + 64 > u32::MAX as u64 {
+            return Err(bad("the GLB would exceed 4 GiB".into()));
+        }
+        let glb = gltf::binary::Glb {
+            header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 },
+            json: Cow::Owned(json_bytes),
+            bin: Some(Cow::Owned(b.bin)),
+        };
+        glb.to_vec().map_err(|e| bad(format!("cannot assemble GLB: {e}")))
     }
-    b.root.push(json::Buffer { byte_length: USize64::from(b.bin.len()), name: None, uri: None, extensions: None, extras: None });
-    let json_bytes = json::serialize::to_vec(&b.root).map_err(|e| bad(format!("cannot serialise glTF JSON: {e}")))?;
-    if json_bytes.len() as u64 + b.bin.len() as u64 + 64 > u32::MAX as u64 {
-        return Err(bad("the GLB would exceed 4 GiB".into()));
-    }
-    let glb = gltf::binary::Glb {
-        header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 },
-        json: Cow::Owned(json_bytes),
-        bin: Some(Cow::Owned(b.bin)),
-    };
-    glb.to_vec().map_err(|e| bad(format!("cannot assemble GLB: {e}")))
 }

@@ -211,7 +211,7 @@ fn read_texture_input(source: &Mesh, src: &Path, target: &Mesh, tgt: &Path, t: &
 /// an error; a missing or unreadable image is one unless `allow_missing` (then the step is
 /// skipped, with the reason).
 pub fn prepare_texture(target: &Mesh, tgt: &Path, allow_missing: bool, fallback: impl FnOnce() -> Option<image::RgbaImage>) -> Result<TextureInput> {
-    TextureTarget::new(target, &display(tgt))?;
+    TextureTarget::check(target, &display(tgt))?;
     match target_texture(target, tgt) {
         Ok((image, name)) => Ok(TextureInput::Ready { image, name, fallback: fallback() }),
         Err((e, _)) if !allow_missing => Err(e),

@@ -38,27 +38,7 @@ pub(super) fn read_obj(path: &Path, limits: &Limits) -> Result<Mesh> {
 
     let err = |line: usize, msg: String| Error::parse(path, Some(format!("line {line}")), msg);
 
-    let mut logical = String::new();
-    let mut logical_start = 0usize;
-    let mut raw_lines = bytes.split(|&b| b == b'\n').enumerate().peekable();
-    while let Some((i, raw)) = raw_lines.next() {
-        let text = String::from_utf8_lossy(raw);
-        let text = text.strip_suffix('\r').unwrap_or(&text);
-        if logical.is_empty() {
-            logical_start = i + 1;
-        }
-        if let Some(head) = text.strip_suffix('\\') {
-            if raw_lines.peek().is_some() {
-                logical.push_str(head);
-                logical.push(' ');
-                continue;
-            }
-            logical.push_str(head);
-        } else {
-            logical.push_str(text);
-        }
-        let line_no = logical_start;
-        let line = std::mem::take(&mut logical);
+    for (line_no, line) in LogicalLines::new(&bytes) {
         let content = line.split('#').next().unwrap_or("");
         let mut tokens = content.split_whitespace();
         let Some(keyword) = tokens.next() else { continue };
@@ -85,15 +65,7 @@ pub(super) fn read_obj(path: &Path, limits: &Limits) -> Result<Mesh> {
             "f" | "fo" => {
                 corners.clear();
                 for t in tokens {
-                    let mut parts = t.split('/');
-                    let v = parts.next().unwrap_or("");
-                    let vt = parts.next().filter(|s| !s.is_empty());
-                    let vi = resolve_index(v, positions.len()).map_err(|m| err(line_no, format!("face corner `{t}`: vertex {m}")))?;
-                    let ti = match vt {
-                        Some(s) => Some(resolve_index(s, coords.len()).map_err(|m| err(line_no, format!("face corner `{t}`: texture coordinate {m}")))?),
-                        None => None,
-                    };
-                    corners.push((vi, ti));
+                    corners.push(face_corner(t, positions.len(), coords.len()).map_err(|m| err(line_no, m))?);
                 }
                 if corners.len() < 3 {
                     return Err(err(line_no, format!("face has {} corners, at least 3 needed", corners.len())));
@@ -129,6 +101,62 @@ pub(super) fn read_obj(path: &Path, limits: &Limits) -> Result<Mesh> {
     let uv = if all_faces_have_uv && !coords.is_empty() && !triangles.is_empty() { Some(UvChannel { coords, triangles: uv_triangles }) } else { None };
     let texture = find_texture(path, limits, &mtllibs, &used_materials);
     Ok(Mesh { positions, triangles, uv, texture })
+}
+
+/// One face corner `v[/vt[/vn]]` → (vertex, texture coordinate) indices, checked against the
+/// `n_v` vertices and `n_vt` texture coordinates defined so far; the error message names it.
+fn face_corner(t: &str, n_v: usize, n_vt: usize) -> std::result::Result<(u32, Option<u32>), String> {
+    let mut parts = t.split('/');
+    let v = parts.next().unwrap_or("");
+    let vt = parts.next().filter(|s| !s.is_empty());
+    let vi = resolve_index(v, n_v).map_err(|m| format!("face corner `{t}`: vertex {m}"))?;
+    let ti = match vt {
+        Some(s) => Some(resolve_index(s, n_vt).map_err(|m| format!("face corner `{t}`: texture coordinate {m}"))?),
+        None => None,
+    };
+    Ok((vi, ti))
+}
+
+/// The logical lines of an OBJ file: physical lines (`\n`, an optional `\r` dropped) joined
+/// where one ends in `\` (the continuation), each with the 1-based number of its first line.
+struct LogicalLines<'a> {
+    lines: std::iter::Peekable<std::iter::Enumerate<std::slice::Split<'a, u8, fn(&u8) -> bool>>>,
+}
+
+impl<'a> LogicalLines<'a> {
+    fn new(bytes: &'a [u8]) -> LogicalLines<'a> {
+        let newline: fn(&u8) -> bool = |&b| b == b'\n';
+        LogicalLines { lines: bytes.split(newline).enumerate().peekable() }
+    }
+}
+
+impl Iterator for LogicalLines<'_> {
+    type Item = (usize, String);
+
+    fn next(&mut self) -> Option<(usize, String)> {
+        let mut logical = String::new();
+        let mut start = None;
+        while let Some((i, raw)) = self.lines.next() {
+            let text = String::from_utf8_lossy(raw);
+            let text = text.strip_suffix('\r').unwrap_or(&text);
+            start.get_or_insert(i + 1);
+            match text.strip_suffix('\\') {
+                Some(head) if self.lines.peek().is_some() => {
+                    logical.push_str(head);
+                    logical.push(' ');
+                }
+                Some(head) => {
+                    logical.push_str(head);
+                    break;
+                }
+                None => {
+                    logical.push_str(text);
+                    break;
+                }
+            }
+        }
+        start.map(|s| (s, logical))
+    }
 }
 
 /// A 1-based (or negative, relative) OBJ index → 0-based, checked against `count` elements

@@ -8,7 +8,7 @@ use std::path::Path;
 
 use glam::{DVec2, DVec3};
 use ply_rs_bw::parser::{Parser, Reader};
-use ply_rs_bw::ply::{ElementDef, Encoding, Property, PropertyAccess, PropertyAccessResult, PropertyType, ScalarType};
+use ply_rs_bw::ply::{ElementDef, Encoding, Header, Property, PropertyAccess, PropertyAccessResult, PropertyType, ScalarType};
 
 use super::{Limits, check_limit, display};
 use crate::mesh::{Mesh, UvChannel};
@@ -113,18 +113,10 @@ fn min_element_bytes(def: &ElementDef, encoding: &Encoding) -> u64 {
     }
 }
 
-pub(super) fn read_ply(path: &Path, limits: &Limits) -> Result<Mesh> {
-    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
-    if meta.is_dir() {
-        return Err(Error::input(display(path), "is a directory, not a file"));
-    }
-    check_limit(path, "bytes", meta.len(), limits.max_file_bytes)?;
-    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut reader = Reader::new(BufReader::new(file));
-    let parser = Parser::<Row>::new();
-    let header = parser.read_header(&mut reader).map_err(|e| Error::parse(path, Some("header".to_string()), first_line(&e.to_string())))?;
-
-    // Counts and plausibility, before any body is read.
+/// Checks a PLY header before any body is read: a `vertex` element with scalar `x y z`, counts
+/// within `limits`, and enough bytes after the header (`remaining`) for what it declares.
+/// Returns the vertex element, whether it has texture coordinates, and the face count.
+fn check_header<'h>(path: &Path, header: &'h Header, limits: &Limits, remaining: u64) -> Result<(&'h ElementDef, bool, u64)> {
     let Some(vdef) = header.elements.get("vertex") else {
         return Err(Error::parse(path, Some("header".to_string()), "no `vertex` element"));
     };
@@ -148,8 +140,6 @@ pub(super) fn read_ply(path: &Path, limits: &Limits) -> Result<Mesh> {
     let face_count = header.elements.get("face").map_or(0, |f| f.count as u64);
     // Every face gives at least one triangle.
     check_limit(path, "faces", face_count, limits.max_triangles)?;
-    let body_start = reader.get_mut().stream_position().map_err(|e| Error::io(path, e))?;
-    let remaining = meta.len().saturating_sub(body_start);
     let mut needed: u128 = 0;
     for (name, def) in &header.elements {
         let need = def.count as u128 * min_element_bytes(def, &header.encoding) as u128;
@@ -165,6 +155,44 @@ pub(super) fn read_ply(path: &Path, limits: &Limits) -> Result<Mesh> {
             ));
         }
     }
+
+    Ok((vdef, has_uv, face_count))
+}
+
+/// A face row's vertex indices (at least 3, each below `vertex_count`), or what is wrong.
+fn face_indices(row: Row, vertex_count: usize) -> std::result::Result<Vec<u32>, String> {
+    if row.list_is_float {
+        return Err("face vertex indices are not integers".into());
+    }
+    let Some(list) = row.list else {
+        return Err("face has no `vertex_indices` list".into());
+    };
+    if list.len() < 3 {
+        return Err(format!("face has {} vertices, at least 3 needed", list.len()));
+    }
+    let mut idx = Vec::with_capacity(list.len());
+    for &v in &list {
+        if v < 0 || v >= vertex_count as i64 {
+            return Err(format!("face uses vertex {v}, but there are {vertex_count} vertices"));
+        }
+        idx.push(v as u32);
+    }
+    Ok(idx)
+}
+
+pub(super) fn read_ply(path: &Path, limits: &Limits) -> Result<Mesh> {
+    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    if meta.is_dir() {
+        return Err(Error::input(display(path), "is a directory, not a file"));
+    }
+    check_limit(path, "bytes", meta.len(), limits.max_file_bytes)?;
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut reader = Reader::new(BufReader::new(file));
+    let parser = Parser::<Row>::new();
+    let header = parser.read_header(&mut reader).map_err(|e| Error::parse(path, Some("header".to_string()), first_line(&e.to_string())))?;
+
+    let body_start = reader.get_mut().stream_position().map_err(|e| Error::io(path, e))?;
+    let (vdef, has_uv, face_count) = check_header(path, &header, limits, meta.len().saturating_sub(body_start))?;
 
     // Preallocate what the header announces, up to a few million (the counts were checked above).
     let cap = |n: u64| n.min(1 << 22) as usize;
@@ -202,22 +230,7 @@ pub(super) fn read_ply(path: &Path, limits: &Limits) -> Result<Mesh> {
                     }
                 }
                 "face" => {
-                    if row.list_is_float {
-                        return Err(Error::parse(path, location(), "face vertex indices are not integers"));
-                    }
-                    let Some(list) = row.list else {
-                        return Err(Error::parse(path, location(), "face has no `vertex_indices` list"));
-                    };
-                    if list.len() < 3 {
-                        return Err(Error::parse(path, location(), format!("face has {} vertices, at least 3 needed", list.len())));
-                    }
-                    let mut idx = Vec::with_capacity(list.len());
-                    for &v in &list {
-                        if v < 0 || v >= vdef.count as i64 {
-                            return Err(Error::parse(path, location(), format!("face uses vertex {v}, but there are {} vertices", vdef.count)));
-                        }
-                        idx.push(v as u32);
-                    }
+                    let idx = face_indices(row, vdef.count).map_err(|m| Error::parse(path, location(), m))?;
                     check_limit(path, "triangles", (triangles.len() + idx.len() - 2) as u64, limits.max_triangles)?;
                     if let Some((&a, rest)) = idx.split_first() {
                         for w in rest.windows(2) {
