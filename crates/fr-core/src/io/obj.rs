@@ -120,13 +120,27 @@ fn face_corner(t: &str, n_v: usize, n_vt: usize) -> std::result::Result<(u32, Op
 /// The logical lines of an OBJ file: physical lines (`\n`, an optional `\r` dropped) joined
 /// where one ends in `\` (the continuation), each with the 1-based number of its first line.
 struct LogicalLines<'a> {
-    lines: std::iter::Peekable<std::iter::Enumerate<std::slice::Split<'a, u8, fn(&u8) -> bool>>>,
+    /// What follows the last physical line read (`None` after the last one).
+    rest: Option<&'a [u8]>,
+    /// The 0-based number of the next physical line.
+    line: usize,
 }
 
 impl<'a> LogicalLines<'a> {
     fn new(bytes: &'a [u8]) -> LogicalLines<'a> {
-        let newline: fn(&u8) -> bool = |&b| b == b'\n';
-        LogicalLines { lines: bytes.split(newline).enumerate().peekable() }
+        LogicalLines { rest: Some(bytes), line: 0 }
+    }
+
+    /// The next physical line (without its `\n`) and its 0-based number.
+    fn physical(&mut self) -> Option<(usize, &'a [u8])> {
+        let rest = self.rest?;
+        let (raw, after) = match rest.iter().position(|&b| b == b'\n') {
+            Some(i) => (&rest[..i], Some(&rest[i + 1..])),
+            None => (rest, None),
+        };
+        self.rest = after;
+        self.line += 1;
+        Some((self.line - 1, raw))
     }
 }
 
@@ -136,12 +150,12 @@ impl Iterator for LogicalLines<'_> {
     fn next(&mut self) -> Option<(usize, String)> {
         let mut logical = String::new();
         let mut start = None;
-        while let Some((i, raw)) = self.lines.next() {
+        while let Some((i, raw)) = self.physical() {
             let text = String::from_utf8_lossy(raw);
             let text = text.strip_suffix('\r').unwrap_or(&text);
             start.get_or_insert(i + 1);
             match text.strip_suffix('\\') {
-                Some(head) if self.lines.peek().is_some() => {
+                Some(head) if self.rest.is_some() => {
                     logical.push_str(head);
                     logical.push(' ');
                 }
