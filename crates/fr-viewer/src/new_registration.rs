@@ -17,6 +17,7 @@ use std::sync::mpsc::{Receiver, TryRecvError};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
+use fr_core::io::same_file;
 use fr_core::pipeline::{InputNames, RegisterInput, RegisterParams};
 use serde_json::json;
 
@@ -135,12 +136,6 @@ pub fn default_out(target: &Path) -> PathBuf {
     }
 }
 
-fn same_file(a: &Path, b: &Path) -> bool {
-    match (a.canonicalize(), b.canonicalize()) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => a == b,
-    }
-}
 
 impl NewRegistration {
     /// Assigns roles to dropped files and fills the fields they name (the others keep their

@@ -232,11 +232,10 @@ pub struct SceneRenderer {
     pub too_large: Vec<Layer>,
 }
 
-fn mesh_edges(triangles: &[[u32; 3]]) -> Vec<u32> {
-    let mut e: Vec<(u32, u32)> = triangles.iter().flat_map(|t| (0..3).map(move |k| (t[k].min(t[(k + 1) % 3]), t[k].max(t[(k + 1) % 3])))).collect();
-    e.sort_unstable();
-    e.dedup();
-    e.into_iter().flat_map(|(a, b)| [a, b]).collect()
+/// The wireframe's line list: each edge of `triangles` (over vertices `0..n`) once, as fr-core's
+/// mesh adjacency orders them (by lower, then higher vertex).
+fn mesh_edges(n: usize, triangles: &[[u32; 3]]) -> Vec<u32> {
+    fr_core::topology::Edges::new(n, triangles).iter().flat_map(|e| [e.lo, e.hi]).collect()
 }
 
 /// Octahedron marker vertices (flat-shaded: 8 faces × 3 corners) around `c`.
@@ -426,7 +425,7 @@ impl SceneRenderer {
                 let m = scene.mesh(layer);
                 let corners = Corners::of(m);
                 let tris: Vec<u32> = corners.triangles.iter().flatten().copied().collect();
-                let edges = mesh_edges(&corners.triangles);
+                let edges = mesh_edges(corners.vertex.len(), &corners.triangles);
                 let verts = corners.vertices(m, scene.display_positions(layer), origin, colors_of(layer));
                 match upload(device, &verts, &tris, &edges) {
                     Some(g) => {
