@@ -1,7 +1,9 @@
-//! One registration job end to end, in memory: the registration (with its shape basis) and
-//! the optional texture step, with the report sections and timings the output folder's report
-//! holds. No file I/O: `io::job` reads a job's inputs from files and writes its folder
-//! (`io::output`); the Python binding builds [`JobInputs`] from arrays.
+//! One job end to end, in memory: a registration (with its shape basis) and the optional
+//! texture step, with the report sections and timings the output folder's report holds; and an
+//! expression session ([`run_session`]): the neutral registered (or reused) and every expression
+//! scan tracked from it. No file I/O: `io::job` and `io::session` read a job's inputs from files
+//! and write its folder (`io::output`); the Python binding builds [`JobInputs`] and
+//! [`SessionInputs`] from arrays.
 
 use std::time::Instant;
 
@@ -191,4 +193,113 @@ pub fn run(inputs: &JobInputs, progress: Option<Progress>) -> Result<JobResult> 
         }
     };
     Ok(JobResult { registration, texture, images, register_seconds, texture_seconds: t_tex.elapsed().as_secs_f64(), prior: inputs.prior.clone() })
+}
+
+/// The neutral of an expression session: registered by the session, or an existing fit reused.
+#[derive(Debug, Clone)]
+pub enum NeutralInput {
+    /// Register the neutral scan (the job's target) as `fr register` does.
+    Register(Box<JobInputs>),
+    /// An existing fit of the neutral scan (`fr expressions --registered DIR`).
+    Reuse(Box<ReusedNeutral>),
+}
+
+/// An existing fit of a session's neutral scan.
+#[derive(Debug, Clone)]
+pub struct ReusedNeutral {
+    /// The fitted neutral: the source's topology, in the neutral scan's frame.
+    pub fitted: Mesh,
+    /// Its registration's report (`Null` when unknown).
+    pub report: serde_json::Value,
+    /// The neutral scan the fit is of (tracked from).
+    pub scan: Mesh,
+    /// The fit's texture (an encoded PNG, the folder's texture.png) when the session's outputs
+    /// are textured.
+    pub texture_png: Option<Vec<u8>>,
+    /// Reading the fit, seconds.
+    pub read_seconds: f64,
+}
+
+/// Everything an expression session needs, read and checked (`io::session` reads it from
+/// files; the Python binding also from arrays).
+#[derive(Debug, Clone)]
+pub struct SessionInputs {
+    /// The source face.
+    pub source: Mesh,
+    /// The neutral: registered here, or reused.
+    pub neutral: NeutralInput,
+    /// How messages and the report name the neutral scan.
+    pub neutral_name: String,
+    /// The neutral scan's texture image, when it has one (the texture cue).
+    pub neutral_image: Option<RgbaImage>,
+    /// The expression scans, as read (cleaned by [`run_session`]), in output order.
+    pub scans: Vec<crate::track::SessionScan>,
+    /// The expression prior on the source's vertices (`None`: a smooth free deformation).
+    pub prior: Option<ShapeBasis>,
+    /// What the prior is, for the report's `prior` (its file, or the built-in prior's name).
+    pub prior_name: Option<String>,
+    /// Tracking parameters.
+    pub params: crate::track::TrackParams,
+    /// Reading the neutral's registration inputs, seconds (0 when built in memory).
+    pub read_seconds: f64,
+}
+
+impl SessionInputs {
+    /// The neutral scan.
+    pub fn neutral_scan(&self) -> &Mesh {
+        match &self.neutral {
+            NeutralInput::Register(j) => &j.target,
+            NeutralInput::Reuse(r) => &r.scan,
+        }
+    }
+
+    /// Are the outputs textured (the neutral's texture step asked for, or the reused fit's
+    /// texture carried over)?
+    pub fn textured(&self) -> bool {
+        match &self.neutral {
+            NeutralInput::Register(j) => j.texture.is_some(),
+            NeutralInput::Reuse(r) => r.texture_png.is_some(),
+        }
+    }
+}
+
+/// What an expression session computed.
+pub struct SessionResult {
+    /// The neutral's registration (`None` when reused).
+    pub registration: Option<JobResult>,
+    /// The fitted neutral every scan was tracked from (the registration's, or the reused one).
+    pub fitted: Mesh,
+    /// Registering the neutral, seconds (0 when reused).
+    pub neutral_seconds: f64,
+    /// The scans tracked.
+    pub tracking: crate::track::SessionTracking,
+}
+
+/// Runs an expression session: the scans cleaned, the neutral registered (unless reused), every
+/// scan tracked from the fitted neutral ([`crate::track::track_session`]). `progress` gets the
+/// neutral registration's stages. A scan that fails to track is reported, not an error.
+pub fn run_session(inputs: &SessionInputs, progress: Option<Progress>) -> Result<SessionResult> {
+    let scans = crate::track::clean_scans(&inputs.scans, "scans")?;
+    let t0 = Instant::now();
+    let (registration, fitted) = match &inputs.neutral {
+        NeutralInput::Register(job) => {
+            let r = run(job, progress)?;
+            let fitted = r.registration.fitted.clone();
+            (Some(r), fitted)
+        }
+        NeutralInput::Reuse(r) => (None, r.fitted.clone()),
+    };
+    if fitted.triangles != inputs.source.triangles {
+        return Err(crate::Error::input("registered", "the fitted neutral is not the source registered (other triangles)"));
+    }
+    let neutral_seconds = if registration.is_some() { t0.elapsed().as_secs_f64() } else { 0.0 };
+    let neutral = crate::track::SessionNeutral {
+        source: &inputs.source,
+        fitted: &fitted,
+        scan: inputs.neutral_scan(),
+        scan_name: &inputs.neutral_name,
+        image: inputs.neutral_image.as_ref(),
+    };
+    let tracking = crate::track::track_session(&neutral, inputs.prior.as_ref(), &scans, &inputs.params)?;
+    Ok(SessionResult { registration, fitted, neutral_seconds, tracking })
 }

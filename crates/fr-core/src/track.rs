@@ -44,12 +44,14 @@ use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::animation::{RetargetParams, RetargetReport, retarget};
 use crate::basis::ShapeBasis;
+use crate::bvh::Bvh;
 use crate::correspondence::{Gates, Pair, SurfaceTarget, pair};
 use crate::metrics::{ErrorStats, surface_error};
 use crate::rigid::Similarity;
 use crate::spatial::{PointTree, farthest_point_sample};
-use crate::texture::SurfaceColour;
+use crate::texture::{RgbaImage, SurfaceColour};
 use crate::{Error, Mesh, Result};
 
 /// One Gauss–Newton fit's parameters.
@@ -738,6 +740,199 @@ fn judge(
     }
 }
 
+/// Points of the surface sampled per triangle for the texture matches (n² per triangle).
+pub const COLOUR_GRID: usize = 3;
+
+/// One expression scan of a session, as read (see [`track_session`]).
+#[derive(Debug, Clone)]
+pub struct SessionScan {
+    /// Its name: the morph target's and the output folder's (see [`check_scan_name`]).
+    pub name: String,
+    /// How the report names the scan (its file, or the caller's name for it).
+    pub label: String,
+    /// The scan, as read (it is cleaned before tracking).
+    pub mesh: Mesh,
+    /// Its texture image, when it has one (used when the scan has texture coordinates).
+    pub image: Option<RgbaImage>,
+    /// Reading it, seconds (the cleaning's time is added).
+    pub read_seconds: f64,
+}
+
+/// Checks a scan's name: 1–64 ASCII letters, digits, `_` or `-` (it names a folder). The error
+/// says what a name must be.
+pub fn check_scan_name(name: &str) -> std::result::Result<(), String> {
+    let ok = !name.is_empty() && name.len() <= 64 && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+    if ok { Ok(()) } else { Err("NAME must be 1-64 letters, digits, '_' or '-'".into()) }
+}
+
+/// A session's scans, cleaned: names checked and unique (`what` names the scans in errors), each
+/// cleaned as a registration cleans its target, with its texture image kept only when the
+/// cleaned scan has texture coordinates.
+pub fn clean_scans(scans: &[SessionScan], what: &str) -> Result<Vec<SessionScan>> {
+    let mut seen = std::collections::BTreeSet::new();
+    let mut out = Vec::with_capacity(scans.len());
+    for s in scans {
+        check_scan_name(&s.name).map_err(|m| Error::input(format!("{what} {:?}", s.name), m))?;
+        if !seen.insert(s.name.as_str()) {
+            return Err(Error::input(what, format!("the name {:?} is given twice", s.name)));
+        }
+        let t = Instant::now();
+        let mesh = crate::clean::clean(&s.mesh, &Default::default(), &s.label)?.mesh;
+        let image = s.image.clone().filter(|_| mesh.uv.is_some());
+        out.push(SessionScan { name: s.name.clone(), label: s.label.clone(), mesh, image, read_seconds: s.read_seconds + t.elapsed().as_secs_f64() });
+    }
+    Ok(out)
+}
+
+/// One scan's section of a session's report.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScanSection {
+    /// The scan's name.
+    pub name: String,
+    /// The scan (its file).
+    pub scan: String,
+    /// "tracked", "rejected" (see tracking.warnings) or "failed" (see error).
+    pub status: &'static str,
+    /// Why tracking failed.
+    pub error: Option<String>,
+    /// Reading and cleaning the scan, seconds.
+    pub read_seconds: f64,
+    /// What tracking measured.
+    pub tracking: Option<TrackReport>,
+    /// Output folder of this scan's fit (NAME/registered.obj), null when not written.
+    pub output: Option<String>,
+}
+
+/// A session's scans tracked from the fitted neutral.
+#[derive(Debug, Clone)]
+pub struct SessionTracking {
+    /// Per scan, in the given order.
+    pub scans: Vec<ScanSection>,
+    /// The accepted scans, in the given order: (name, tracked fit).
+    pub targets: Vec<(String, Tracked)>,
+    /// How the prior was carried onto the fitted neutral (`None` without a prior).
+    pub prior_transfer: Option<RetargetReport>,
+    /// The neutral scan's cleaning and texture features, the prior's transfer and the tracking
+    /// of every scan, seconds.
+    pub seconds: f64,
+}
+
+impl SessionTracking {
+    /// One line per scan not tracked: why it was left out.
+    pub fn warnings(&self) -> Vec<String> {
+        let mut warnings = Vec::new();
+        for s in &self.scans {
+            let why = match (&s.error, &s.tracking) {
+                (Some(e), _) => e.clone(),
+                (None, Some(t)) if !t.accepted => t.warnings.join("; "),
+                _ => continue,
+            };
+            warnings.push(format!("--scan {}: not tracked, left out of blendshapes.glb: {why}", s.name));
+        }
+        warnings
+    }
+}
+
+/// The neutral of a session, as the tracker starts from it.
+pub struct SessionNeutral<'a> {
+    /// The source face (the prior's blendshapes are on its vertices).
+    pub source: &'a Mesh,
+    /// The source registered onto the neutral scan, in its frame.
+    pub fitted: &'a Mesh,
+    /// The neutral scan, as read (cleaned by [`track_session`]).
+    pub scan: &'a Mesh,
+    /// How errors name the neutral scan.
+    pub scan_name: &'a str,
+    /// Its texture image, when it has one.
+    pub image: Option<&'a RgbaImage>,
+}
+
+/// Tracks every scan of a session from the fitted neutral `neutral`, with the expression prior
+/// `prior` on the *source's* vertices (carried onto the fitted neutral by [`retarget`]); the
+/// scans already cleaned ([`clean_scans`]). A scan that fails or is rejected is reported, not an
+/// error.
+pub fn track_session(neutral: &SessionNeutral, prior: Option<&ShapeBasis>, scans: &[SessionScan], params: &TrackParams) -> Result<SessionTracking> {
+    let t0 = Instant::now();
+    params.check("track parameters")?;
+    let (source, fitted) = (neutral.source, neutral.fitted);
+    let neutral_scan = crate::clean::clean(neutral.scan, &Default::default(), neutral.scan_name)?.mesh;
+    let face = face_mask(fitted, &neutral_scan);
+    let use_texture = params.prior.texture_weight > 0.0 || params.local.texture_weight > 0.0;
+    let neutral_image = neutral.image.filter(|_| use_texture && neutral_scan.uv.is_some());
+    let features = neutral_image.and_then(|image| neutral_features(fitted, &face, &neutral_scan, image, params));
+    let (carried, prior_transfer) = match prior {
+        Some(b) => {
+            let (deltas, rep) = retarget(source, fitted, &b.deltas, &RetargetParams::default())?;
+            (Some(ShapeBasis { names: b.names.clone(), deltas }), Some(rep))
+        }
+        None => (None, None),
+    };
+    let ts = TrackSource { neutral: fitted, prior: carried.as_ref(), face: &face };
+    let mut sections = Vec::with_capacity(scans.len());
+    let mut targets = Vec::new();
+    for scan in scans {
+        let features = features.as_deref().filter(|_| scan.image.is_some());
+        let (section, result) = track_one(scan, features, &ts, params);
+        if let Some(t) = result {
+            targets.push((scan.name.clone(), t));
+        }
+        sections.push(section);
+    }
+    Ok(SessionTracking { scans: sections, targets, prior_transfer, seconds: t0.elapsed().as_secs_f64() })
+}
+
+/// The fitted neutral's vertices on the neutral scan (within 1 % of its diagonal, off its border).
+fn face_mask(fitted: &Mesh, scan: &Mesh) -> Vec<bool> {
+    let bvh = Bvh::from_mesh(scan);
+    let border = scan.border_vertices();
+    surface_error(&fitted.positions, &bvh, &scan.triangles, &border, 0.01, scan.bounds().diagonal()).face_area
+}
+
+/// The neutral's texture features ([`texture_features`]) at its face vertices, when the neutral
+/// scan has texture coordinates.
+fn neutral_features(fitted: &Mesh, face: &[bool], scan: &Mesh, image: &RgbaImage, params: &TrackParams) -> Option<Vec<Feature>> {
+    let colour = SurfaceColour::new(scan, image)?;
+    let cloud = ColourCloud::new(&colour, COLOUR_GRID);
+    let bvh = Bvh::from_mesh(scan);
+    let normals = scan.face_normals();
+    let border = scan.border_vertices();
+    let target = SurfaceTarget { mesh: scan, bvh: &bvh, face_normals: &normals, border: &border };
+    let candidates: Vec<u32> = (0..fitted.positions.len() as u32).filter(|&v| face[v as usize]).collect();
+    Some(texture_features(&fitted.positions, &candidates, &target, &colour, &cloud, params))
+}
+
+/// Tracks one scan: its report section, and the tracked result when accepted.
+fn track_one(scan: &SessionScan, features: Option<&[Feature]>, ts: &TrackSource, params: &TrackParams) -> (ScanSection, Option<Tracked>) {
+    let mesh = &scan.mesh;
+    let bvh = Bvh::from_mesh(mesh);
+    let normals = mesh.face_normals();
+    let border = mesh.border_vertices();
+    let target = SurfaceTarget { mesh, bvh: &bvh, face_normals: &normals, border: &border };
+    let mut section = ScanSection {
+        name: scan.name.clone(),
+        scan: scan.label.clone(),
+        status: "failed",
+        error: None,
+        read_seconds: scan.read_seconds,
+        tracking: None,
+        output: None,
+    };
+    let colour = scan.image.as_ref().and_then(|i| SurfaceColour::new(mesh, i));
+    let cloud = features.and(colour.as_ref()).map(|c| ColourCloud::new(c, COLOUR_GRID));
+    let cue = features.zip(cloud.as_ref()).map(|(features, cloud)| TextureCue { features, cloud });
+    match track(ts, &target, cue.as_ref(), params) {
+        Ok(t) => {
+            section.status = if t.report.accepted { "tracked" } else { "rejected" };
+            section.tracking = Some(t.report.clone());
+            (section, t.report.accepted.then_some(t))
+        }
+        Err(e) => {
+            section.error = Some(e.to_string());
+            (section, None)
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -825,5 +1020,21 @@ mod tests {
         assert!(p.check("t").unwrap_err().to_string().contains("samples"));
         let p = TrackParams { min_fitted_fraction: 1.5, ..Default::default() };
         assert!(p.check("t").is_err());
+    }
+
+    #[test]
+    fn scan_names_are_checked_and_unique() {
+        let (neutral, _) = setup();
+        let scan = |name: &str| SessionScan { name: name.into(), label: format!("{name}.obj"), mesh: neutral.clone(), image: None, read_seconds: 0.0 };
+        assert!(check_scan_name("jaw_open-2").is_ok());
+        for bad in ["", "../up", "a b", "é", &"x".repeat(65)] {
+            assert!(check_scan_name(bad).is_err(), "{bad:?}");
+        }
+        let ok = clean_scans(&[scan("a"), scan("b")], "scans").unwrap();
+        assert_eq!(ok.iter().map(|s| s.name.as_str()).collect::<Vec<_>>(), ["a", "b"]);
+        let e = clean_scans(&[scan("a"), scan("a")], "scans").unwrap_err();
+        assert!(e.is_bad_input() && e.to_string().contains("given twice"), "{e}");
+        let e = clean_scans(&[scan("a/b")], "scans").unwrap_err();
+        assert!(e.is_bad_input() && e.to_string().contains("NAME"), "{e}");
     }
 }

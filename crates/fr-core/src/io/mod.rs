@@ -11,6 +11,7 @@
 //! | anything | | [`write_atomic`] |
 //! | a registration's output folder | [`output::read_register_folder`] | [`output::write_register_files`], [`output::write_report`] |
 //! | a registration job's inputs | [`job::read_job_inputs`] | [`job::write_job_folder`] |
+//! | an expression session's inputs and folder | [`session::read_session_inputs`] | [`session::write_session_folder`] |
 //!
 //! Principles:
 //! - **No panics on any input.** Every count a file announces is checked against [`Limits`]
@@ -49,6 +50,7 @@ mod obj;
 pub mod output;
 mod ply;
 pub mod prior;
+pub mod session;
 #[cfg(test)]
 mod tests;
 
