@@ -7,17 +7,11 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Result;
-use fr_core::Mesh;
-use fr_core::io;
 use fr_core::io::job::TextureOptions;
 use fr_core::io::output::RunInfo;
 use fr_core::io::session::{self, SessionFiles};
 
 use crate::common::{rayon_threads, same_file, usage};
-
-/// The bundled ICT face's expression blendshapes: the default prior when the source is the
-/// bundled ICT neutral.
-const ICT_EXPRESSIONS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../assets/ict_face/ict_face_expressions.glb");
 
 /// Arguments of `fr expressions`.
 #[derive(clap::Args, Debug, Clone)]
@@ -40,9 +34,10 @@ pub struct ExpressionsArgs {
     #[arg(long = "scan", value_name = "NAME=SCAN", required = true)]
     pub scans: Vec<String>,
     /// The source's expression blendshapes (a GLB whose morph targets are on the source's
-    /// vertices): the prior of what faces do. Default: the bundled ICT blendshapes when the
-    /// source is the bundled ICT neutral; otherwise without it the expressions are fitted as a
-    /// smooth free deformation.
+    /// vertices): the prior of what faces do. Default: the expression blendshapes of fr's
+    /// built-in face prior (ICT-FaceKit's 53), carried onto the source as `fr register` carries
+    /// the prior (for the bundled ICT neutral: ICT's own blendshapes); report.json's
+    /// `prior_source` says which was used.
     #[arg(long, value_name = "BASIS.glb")]
     pub src_basis: Option<PathBuf>,
     /// Output folder (created if missing): registered.obj, blendshapes.glb, NAME/registered.obj,
@@ -130,8 +125,8 @@ fn check_args(args: &ExpressionsArgs, scans: &[(String, PathBuf)]) -> Result<()>
 
 impl ExpressionsArgs {
     /// The session's input files and options, as fr-core's `io::session` takes them (`scans`
-    /// parsed by [`parse_scans`]; `src_basis` the prior's file).
-    fn files(&self, scans: Vec<(String, PathBuf)>, src_basis: Option<PathBuf>) -> SessionFiles {
+    /// parsed by [`parse_scans`]).
+    fn files(&self, scans: Vec<(String, PathBuf)>) -> SessionFiles {
         let t = &self.texture;
         SessionFiles {
             src: self.src.clone(),
@@ -139,7 +134,7 @@ impl ExpressionsArgs {
             neutral: self.neutral.clone(),
             registered: self.registered.clone(),
             scans,
-            src_basis,
+            src_basis: self.src_basis.clone(),
             config: self.config.clone(),
             texture: t.texture.then_some(TextureOptions { size: t.texture_size, padding: t.texture_padding, allow_missing: t.allow_missing_texture }),
         }
@@ -150,10 +145,7 @@ impl ExpressionsArgs {
 pub fn run(args: &ExpressionsArgs, started: Instant) -> Result<()> {
     let scans = parse_scans(&args.scans)?;
     check_args(args, &scans)?;
-    let limits = io::Limits::default();
-    let source = io::read_mesh(&args.src, &limits)?;
-    let prior_path = prior_file(args, &source, &limits)?;
-    let files = args.files(scans, prior_path);
+    let files = args.files(scans);
     let inputs = session::read_session_inputs(&files, Some(&args.out)).map_err(|e| name_the_argument(e, &files))?;
     let result = fr_core::job::run_session(&inputs, None)?;
     if let Some(reg) = &result.registration {
@@ -193,17 +185,4 @@ fn name_the_argument(e: fr_core::Error, files: &SessionFiles) -> anyhow::Error {
         (None, Some(d)) => anyhow::Error::new(e).context(format!("--registered {}", d.display())),
         _ => e.into(),
     }
-}
-
-/// The prior's file: --src-basis, else the bundled ICT blendshapes when the source is the bundled
-/// ICT neutral (same vertices), else none.
-fn prior_file(args: &ExpressionsArgs, source: &Mesh, limits: &io::Limits) -> Result<Option<PathBuf>> {
-    if let Some(p) = &args.src_basis {
-        return Ok(Some(p.clone()));
-    }
-    let bundled = PathBuf::from(ICT_EXPRESSIONS);
-    let Ok(ict) = io::read_mesh(&bundled, limits) else { return Ok(None) };
-    let diag = source.bounds().diagonal();
-    let same = ict.positions.len() == source.positions.len() && ict.positions.iter().zip(&source.positions).all(|(a, b)| a.distance(*b) <= 1e-6 * diag);
-    Ok(same.then_some(bundled))
 }

@@ -92,7 +92,12 @@ fn writes_every_output_and_leaves_out_the_scan_of_another_person() {
     assert_eq!(r["command"], "expressions");
     assert_eq!(r["tracked"], 2);
     assert_eq!(r["not_tracked"], 1);
-    assert!(r["prior"].as_str().unwrap().ends_with("ict_face_expressions.glb"), "the bundled ICT blendshapes are the default prior");
+    // The default prior: the built-in face prior's 53 expression blendshapes (on the ICT neutral,
+    // its template, taken as they are).
+    assert_eq!(r["prior_source"]["used"], "builtin", "{}", r["prior_source"]);
+    assert_eq!(r["prior"], r["prior_source"]["builtin"]["prior"]);
+    assert_eq!(r["prior_modes"], 53);
+    assert_eq!(r["prior_source"]["builtin"]["transfer"]["identity"], true);
     assert!(r["neutral_registration"]["registration"]["surface_error"]["median"].is_number());
     let scans = r["scans"].as_array().unwrap();
     assert_eq!(scans.len(), 3);
@@ -185,6 +190,45 @@ fn registered_reuses_a_neutral_fit_and_tracks_the_same() {
     let (_, b) = morphs(&out);
     assert_eq!(b.len(), 1);
     assert_eq!(a[0], b[0], "the same scan tracked from the same neutral fit gives the same blendshape");
+}
+
+#[test]
+fn src_basis_replaces_the_builtin_prior() {
+    let (first, _) = shared_run();
+    let out = scratch("expressions-src-basis").join("out");
+    let (src, lm) = ict();
+    let glb = assets().join("ict_face/ict_face_expressions.glb");
+    let jaw = format!("jaw_open={}", s(&session("jaw_open/target.obj")));
+    let o = fr(&[
+        "expressions",
+        "--quiet",
+        "--src",
+        s(&src),
+        "--src-landmarks",
+        s(&lm),
+        "--neutral",
+        s(&session("neutral/target.obj")),
+        "--registered",
+        s(first),
+        "--scan",
+        &jaw,
+        "--src-basis",
+        s(&glb),
+        "--out",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&out);
+    assert_eq!(r["prior_source"]["used"], "src_basis");
+    assert_eq!(r["prior"].as_str().unwrap(), s(&glb));
+    assert_eq!(r["prior_modes"], 53);
+    // The built-in prior stores the same blendshapes in 16 bits: the fit barely changes.
+    let (_, a) = morphs(first);
+    let (_, b) = morphs(&out);
+    let (da, db) = (&a.iter().find(|(n, _)| n == "jaw_open").unwrap().1, &b[0].1);
+    let diff: f64 = da.iter().zip(db).map(|(x, y)| x.distance(*y)).sum();
+    let size: f64 = db.iter().map(|d| d.length()).sum();
+    assert!(diff < 0.01 * size, "jaw_open changes by {:.3} % of its size between the GLB's blendshapes and the built-in prior's", 100.0 * diff / size);
 }
 
 /// Runs `fr expressions` with `extra` after the source flags and checks the bad-input contract.

@@ -238,6 +238,8 @@ pub struct SessionInputs {
     pub prior: Option<ShapeBasis>,
     /// What the prior is, for the report's `prior` (its file, or the built-in prior's name).
     pub prior_name: Option<String>,
+    /// Which prior it is and where its modes came from, for the report.
+    pub prior_source: PriorSection,
     /// Tracking parameters.
     pub params: crate::track::TrackParams,
     /// Reading the neutral's registration inputs, seconds (0 when built in memory).

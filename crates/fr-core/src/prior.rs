@@ -43,6 +43,18 @@ pub struct FacePrior {
     pub basis: ShapeBasis,
 }
 
+/// Names of a prior's identity modes start with this (`identity_00` …, as
+/// `scripts/make_face_prior.py` writes them); every other mode is an expression blendshape.
+pub const IDENTITY_MODE_PREFIX: &str = "identity_";
+
+/// The expression blendshapes of a prior's basis (or of its transfer onto a source): every mode
+/// but the identity modes, in order.
+pub fn expression_modes(basis: &ShapeBasis) -> ShapeBasis {
+    let keep = |n: &String| !n.starts_with(IDENTITY_MODE_PREFIX);
+    let (names, deltas) = basis.names.iter().zip(&basis.deltas).filter(|(n, _)| keep(n)).map(|(n, d)| (n.clone(), d.clone())).unzip();
+    ShapeBasis { names, deltas }
+}
+
 /// Parameters of carrying a prior onto a source.
 #[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]

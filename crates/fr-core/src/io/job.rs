@@ -178,6 +178,12 @@ fn prior_basis(
     if !prior {
         return Ok((basis, PriorSection::none("--no-prior")));
     }
+    builtin_basis(source, source_landmarks, cache)
+}
+
+/// The built-in face prior carried onto `source` (read from the cache `cache`, else
+/// [`super::prior::default_cache_dir`], when a transfer for this content is there), every mode.
+pub fn builtin_basis(source: &Mesh, source_landmarks: &[SourceLandmark], cache: Option<PathBuf>) -> Result<(ShapeBasis, PriorSection)> {
     let prior = super::prior::builtin_prior()?;
     let cache = cache.or_else(super::prior::default_cache_dir);
     let (basis, origin) = super::prior::source_prior(&prior, source, source_landmarks, &Default::default(), cache.as_deref())?;

@@ -255,6 +255,22 @@ mod tests {
     }
 
     #[test]
+    fn the_builtin_expression_modes_are_the_bundled_ict_blendshapes() {
+        let p = builtin_prior().unwrap();
+        let expr = crate::prior::expression_modes(&p.basis);
+        let n = p.template.positions.len();
+        let glb = crate::io::read_shape_basis(concat!(env!("CARGO_MANIFEST_DIR"), "/../../assets/ict_face/ict_face_expressions.glb"), n, &Default::default())
+            .unwrap();
+        assert_eq!(expr.names, glb.names, "the 53 ICT blendshapes, by name and in order");
+        assert_eq!(expr.len() + 40, p.basis.len());
+        for ((a, b), name) in expr.deltas.iter().zip(&glb.deltas).zip(&expr.names) {
+            let max = b.iter().map(|v| v.abs().max_element()).fold(0.0, f64::max);
+            let err = a.iter().zip(b).map(|(x, y)| (*x - *y).abs().max_element()).fold(0.0, f64::max);
+            assert!(err <= max / 32767.0 * 0.5 + 1e-7, "{name}: quantisation error {err} for a mode of max {max}");
+        }
+    }
+
+    #[test]
     fn truncated_or_foreign_bytes_are_errors() {
         for n in [0, 7, 8, 20, 1000] {
             assert!(parse_prior(&BUILTIN[..n], "p").is_err(), "{n} bytes");

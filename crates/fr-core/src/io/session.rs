@@ -19,9 +19,14 @@ use serde::Serialize;
 
 use super::job::{RegisterFiles, TextureOptions, read_job_inputs};
 use super::output::{self, RegisterInputs, RunInfo};
-use super::{Limits, ObjMaterial, display, json_bytes, load_texture, read_json, read_limited, read_mesh, read_shape_basis, write_atomic, write_glb, write_obj};
+use super::{
+    Limits, ObjMaterial, display, json_bytes, load_texture, read_json, read_limited, read_mesh, read_shape_basis, read_source_landmarks, write_atomic,
+    write_glb, write_obj,
+};
 use crate::animation::RetargetReport;
-use crate::job::{NeutralInput, ReusedNeutral, SessionInputs, SessionResult};
+use crate::basis::ShapeBasis;
+use crate::job::{NeutralInput, PriorSection, ReusedNeutral, SessionInputs, SessionResult};
+use crate::landmarks::SourceLandmark;
 use crate::mesh::Mesh;
 use crate::pipeline::Mode;
 use crate::track::{ScanSection, SessionScan, TrackParams};
@@ -131,14 +136,44 @@ pub fn read_session_inputs(files: &SessionFiles, out: Option<&Path>) -> Result<S
         }
     };
     let read_seconds = t_read.elapsed().as_secs_f64();
-    let prior = files.src_basis.as_ref().map(|p| read_shape_basis(p, source.positions.len(), &limits)).transpose()?;
-    let prior_name = files.src_basis.as_deref().map(display);
+    let source_landmarks = match &neutral {
+        NeutralInput::Register(j) => j.source_landmarks.clone(),
+        NeutralInput::Reuse(_) => read_source_landmarks(&files.src_landmarks)?,
+    };
+    let (prior, prior_name, prior_source) = expression_prior(files.src_basis.as_deref(), &source, &source_landmarks)?;
     let scans = files.scans.iter().map(|(name, path)| read_scan(name, path, &limits)).collect::<Result<Vec<_>>>()?;
     let neutral_image = match &neutral {
         NeutralInput::Register(j) => scan_texture(&j.target, &limits),
         NeutralInput::Reuse(r) => scan_texture(&r.scan, &limits),
     };
-    Ok(SessionInputs { source, neutral, neutral_name: display(&files.neutral), neutral_image, scans, prior, prior_name, params, read_seconds })
+    Ok(SessionInputs {
+        source,
+        neutral,
+        neutral_name: display(&files.neutral),
+        neutral_image,
+        scans,
+        prior: Some(prior),
+        prior_name: Some(prior_name),
+        prior_source,
+        params,
+        read_seconds,
+    })
+}
+
+/// The expression prior on `source`: the blendshapes of the `src_basis` file (a GLB whose
+/// morph targets are on the source's vertices), else the built-in face prior's expression
+/// blendshapes carried onto the source ([`super::job::builtin_basis`], cached as `fr register`
+/// caches it; on the prior's own template, the ICT neutral, they are ICT's blendshapes as the
+/// prior stores them, 16-bit). Also what the report's `prior` names, and which prior it is.
+pub fn expression_prior(src_basis: Option<&Path>, source: &Mesh, landmarks: &[SourceLandmark]) -> Result<(ShapeBasis, String, PriorSection)> {
+    if let Some(p) = src_basis {
+        let basis = read_shape_basis(p, source.positions.len(), &Limits::default())?;
+        let section = PriorSection { used: "src_basis", reason: Some("--src-basis given: it replaces the built-in prior".into()), builtin: None };
+        return Ok((basis, display(p), section));
+    }
+    let (all, section) = super::job::builtin_basis(source, landmarks, None)?;
+    let name = section.builtin.as_ref().map_or_else(|| super::prior::BUILTIN_NAME.to_string(), |o| o.prior.clone());
+    Ok((crate::prior::expression_modes(&all), name, section))
 }
 
 /// Tracking parameters: the `--config` file's (any subset of [`TrackParams`]' fields, checked,
@@ -197,12 +232,16 @@ pub struct SessionReportFile<'a> {
     pub run: &'a RunInfo,
     /// Files of the folder (names relative to it).
     pub outputs: Vec<String>,
-    /// The prior used: the blendshape file, or null (smooth free deformation).
+    /// The prior used: the blendshape file, the built-in prior's name, or null (a smooth free
+    /// deformation).
     pub prior: Option<&'a str>,
     /// Modes of the prior.
     pub prior_modes: usize,
     /// How the prior was carried onto the fitted neutral.
     pub prior_transfer: Option<&'a RetargetReport>,
+    /// Which prior it is: "builtin" (fr's face prior's expression blendshapes, with its transfer
+    /// onto the source) or "src_basis" (the `--src-basis` file).
+    pub prior_source: &'a PriorSection,
     /// The tracking parameters used.
     pub params: &'a TrackParams,
     /// The neutral's registration: the `fr register` report (its own, or the reused folder's),
@@ -299,6 +338,7 @@ pub fn session_report<'a>(inputs: &'a SessionInputs, result: &'a SessionResult, 
         prior: inputs.prior_name.as_deref(),
         prior_modes: tracking.prior_transfer.as_ref().map_or(0, |t| t.fields),
         prior_transfer: tracking.prior_transfer.as_ref(),
+        prior_source: &inputs.prior_source,
         params: &inputs.params,
         neutral_registration,
         neutral_seconds,
