@@ -226,7 +226,7 @@ impl FacePrior {
         source_landmarks
             .iter()
             .filter(|l| self.landmarks.iter().any(|t| t.name == l.name))
-            .filter(|l| given.is_empty() || given.iter().any(|g| *g == l.name))
+            .filter(|l| given.is_empty() || given.contains(&l.name))
             .filter_map(|l| {
                 source.positions.get(l.vertex as usize).map(|p| TargetLandmark {
                     name: l.name.clone(),
