@@ -374,7 +374,7 @@ fn register<'py>(
     let tex = texture.then_some(job::TextureOptions { size: texture_size, padding: texture_padding, allow_missing: allow_missing_texture });
     let threads = rayon::current_num_threads();
     let done = py.detach(|| -> fr_core::Result<(JobResult, Vec<u8>)> {
-        let (inputs, files) = job_inputs(&src, &tgt, &slm, tlm.as_ref(), params, tex)?;
+        let (inputs, files) = job_inputs(&src, &tgt, "tgt", &slm, tlm.as_ref(), params, tex, true)?;
         let read_seconds = started.elapsed().as_secs_f64();
         let result = fr_core::job::run(&inputs, None)?;
         let report = report_bytes(&result, &files, threads, read_seconds, started)?;
@@ -387,26 +387,30 @@ fn register<'py>(
 /// The job's inputs: read from files as the CLI reads them when every input is a file
 /// (`io::job::read_job_inputs`, so results are the CLI's), else assembled from the arrays.
 /// Also the files as the report names them (an array input by its argument's name).
+/// `tgt_arg` names an array target (its argument); `prior`: fit the built-in face prior.
+#[allow(clippy::too_many_arguments)]
 fn job_inputs(
     src: &MeshArg,
     tgt: &MeshArg,
+    tgt_arg: &str,
     slm: &LandmarkArg,
     tlm: Option<&LandmarkArg>,
     params: RegisterParams,
     texture: Option<job::TextureOptions>,
+    prior: bool,
 ) -> fr_core::Result<(JobInputs, job::RegisterFiles)> {
     let path = |m: &MeshArg| if let MeshArg::File(p) = m { Some(p.clone()) } else { None };
     let lpath = |l: &LandmarkArg| if let LandmarkArg::File(p) = l { Some(p.clone()) } else { None };
     let files = job::RegisterFiles {
         src: path(src).unwrap_or_else(|| "src".into()),
-        tgt: path(tgt).unwrap_or_else(|| "tgt".into()),
+        tgt: path(tgt).unwrap_or_else(|| tgt_arg.into()),
         src_landmarks: lpath(slm).unwrap_or_else(|| "src_landmarks".into()),
         tgt_landmarks: tlm.map(|l| lpath(l).unwrap_or_else(|| "tgt_landmarks".into())),
         src_basis: Vec::new(),
         config: None,
         mode: params.mode,
         texture,
-        prior: true,
+        prior,
         prior_cache: None,
     };
     let all_files = path(src).is_some() && path(tgt).is_some() && lpath(slm).is_some() && tlm.is_none_or(|l| lpath(l).is_some());
@@ -429,7 +433,7 @@ fn job_inputs(
     let names = InputNames {
         source: name_of("src", path(src).as_deref()),
         source_landmarks: name_of("src_landmarks", lpath(slm).as_deref()),
-        target: name_of("tgt", path(tgt).as_deref()),
+        target: name_of(tgt_arg, path(tgt).as_deref()),
         target_landmarks: tlm.map(|l| name_of("tgt_landmarks", lpath(l).as_deref())),
     };
     let texture = match texture {
@@ -533,8 +537,11 @@ fn _fr(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<texture_fn::Textured>()?;
     m.add_function(wrap_pyfunction!(retarget_fn::retarget, m)?)?;
     m.add_class::<retarget_fn::Retargeted>()?;
+    m.add_function(wrap_pyfunction!(expressions_fn::expressions, m)?)?;
+    m.add_class::<expressions_fn::Expressions>()?;
     Ok(())
 }
 
+mod expressions_fn;
 mod retarget_fn;
 mod texture_fn;

@@ -240,7 +240,7 @@ pub fn save_png(path: impl AsRef<Path>, image: &image::RgbaImage) -> Result<()> 
 }
 
 /// `image` encoded as PNG (`path` names it in errors).
-pub(crate) fn png_bytes(image: &image::RgbaImage, path: &Path) -> Result<Vec<u8>> {
+pub fn png_bytes(image: &image::RgbaImage, path: &Path) -> Result<Vec<u8>> {
     let mut buf = Vec::new();
     image.write_to(&mut std::io::Cursor::new(&mut buf), image::ImageFormat::Png).map_err(|e| Error::input(display(path), format!("cannot encode PNG: {e}")))?;
     Ok(buf)

@@ -132,7 +132,8 @@ pub fn read_session_inputs(files: &SessionFiles, out: Option<&Path>) -> Result<S
         }
         Some(dir) => {
             let source = read_mesh(&files.src, &limits)?;
-            (NeutralInput::Reuse(Box::new(read_reused_neutral(dir, &files.neutral, &source, files.texture.is_some())?)), source)
+            let scan = read_mesh(&files.neutral, &limits)?;
+            (NeutralInput::Reuse(Box::new(read_reused_neutral(dir, scan, &source, files.texture.is_some())?)), source)
         }
     };
     let read_seconds = t_read.elapsed().as_secs_f64();
@@ -185,10 +186,10 @@ pub fn read_track_params(config: Option<&Path>) -> Result<TrackParams> {
     Ok(params)
 }
 
-/// An `fr register --out` folder of the neutral scan `neutral`, reused: its registered.obj (the
-/// source registered: same triangles as `source`), its report (`Null` when unreadable), the
-/// neutral scan itself and, when `textured`, the folder's texture.png.
-pub fn read_reused_neutral(dir: &Path, neutral: &Path, source: &Mesh, textured: bool) -> Result<ReusedNeutral> {
+/// An `fr register --out` folder of the neutral scan `scan`, reused: its registered.obj (the
+/// source registered: same triangles as `source`), its report (`Null` when unreadable) and,
+/// when `textured`, the folder's texture.png.
+pub fn read_reused_neutral(dir: &Path, scan: Mesh, source: &Mesh, textured: bool) -> Result<ReusedNeutral> {
     let t0 = Instant::now();
     let limits = Limits::default();
     let what = format!("--registered {}", dir.display());
@@ -205,7 +206,6 @@ pub fn read_reused_neutral(dir: &Path, neutral: &Path, source: &Mesh, textured: 
     } else {
         None
     };
-    let scan = read_mesh(neutral, &limits)?;
     Ok(ReusedNeutral { fitted, report, scan, texture_png, read_seconds: t0.elapsed().as_secs_f64() })
 }
 
@@ -219,7 +219,7 @@ pub fn read_scan(name: &str, path: &Path, limits: &Limits) -> Result<SessionScan
 }
 
 /// A scan's texture image, when it has one (and UVs) that can be read.
-fn scan_texture(mesh: &Mesh, limits: &Limits) -> Option<image::RgbaImage> {
+pub fn scan_texture(mesh: &Mesh, limits: &Limits) -> Option<image::RgbaImage> {
     mesh.uv.as_ref()?;
     load_texture(mesh.texture.as_ref()?, limits).ok()
 }

@@ -10,6 +10,11 @@ does, with numpy arrays in and out::
     print(reg.report["surface_error"])   # the registration's surface error (relative to the scan's diagonal)
     reg.save("out/lee")                  # exactly what `fr register --out out/lee` writes
 
+    # A person's own blendshapes from a session of scans (``fr expressions``):
+    ex = fr.expressions("assets/ict_face/ict_face_neutral.obj", "assets/ict_face/landmarks.json",
+                        "session/neutral.obj", {"jaw_open": "session/jaw_open.obj"})
+    ex.deltas[0]                         # float64 (N, 3): jaw_open as a displacement of ex.neutral
+
 Meshes are file paths or :class:`Mesh` objects built from numpy arrays; landmarks are a path, the
 JSON of a landmark file as a dict, or ``{name: vertex_id}`` (source) / ``{name: [x, y, z]}``
 (target). Errors are :class:`BadInputError` (bad input: ``.kind``, ``.file`` and the one-line
@@ -21,18 +26,39 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Any, Mapping, Optional, Union
+import warnings
+from typing import Any, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from . import _fr
 from ._fr import BadInputError, FrError, Mesh
 
-__all__ = ["register", "texture", "retarget", "Mesh", "Registration", "Texture", "Retargeted", "Report", "BadInputError", "FrError"]
+__all__ = [
+    "register",
+    "texture",
+    "retarget",
+    "expressions",
+    "Mesh",
+    "Registration",
+    "Texture",
+    "Retargeted",
+    "Expressions",
+    "Report",
+    "BadInputError",
+    "FrError",
+]
 __version__ = _fr.VERSION
 
 PathLike = Union[str, "os.PathLike[str]"]
 MeshLike = Union[PathLike, Mesh]
+
+
+def _bad(what: str, message: str) -> BadInputError:
+    """A BadInputError about argument ``what``, as the native side raises it."""
+    e = BadInputError(f"{what}: {message}")
+    e.kind, e.file = "invalid_input", what
+    return e
 
 
 def _path_or(x: Any) -> Any:
@@ -230,3 +256,138 @@ def retarget(src: MeshLike, registered: Union[MeshLike, Registration], anim: Uni
     if isinstance(registered, Registration):
         registered = registered.mesh
     return Retargeted(_fr.retarget(_path_or(src), _path_or(registered), _path_or(anim), scale))
+
+
+class Expressions:
+    """The result of :func:`expressions`: a person's own blendshapes on the fitted neutral.
+
+    Attributes:
+        neutral: the fitted neutral's vertices, float64 (N, 3) (the source's vertex order).
+        faces: the source's triangles, int64 (M, 3).
+        names: the tracked scans' names (the morph targets), in the order given; a scan that was
+            rejected or failed is not among them (the report says why).
+        deltas: float64 (K, N, 3): expression ``names[k]`` as a displacement of ``neutral``, in
+            the neutral scan's frame with the head motion removed (blendshapes.glb's morph targets).
+        fits: float64 (K, N, 3): each tracked scan's fit in its own scan's frame
+            (``NAME/registered.obj``).
+        report: the dict ``report.json`` holds.
+        mesh: the fitted neutral as an :class:`Mesh` (faces, UVs).
+    """
+
+    def __init__(self, native: Any):
+        self._native = native
+        self.report = json.loads(native.report_json)
+        self.names = list(native.names)
+
+    @property
+    def neutral(self) -> np.ndarray:
+        return self._native.neutral
+
+    @property
+    def faces(self) -> np.ndarray:
+        return self._native.mesh.faces
+
+    @property
+    def mesh(self) -> Mesh:
+        return self._native.mesh
+
+    @property
+    def deltas(self) -> np.ndarray:
+        return self._native.deltas
+
+    @property
+    def fits(self) -> np.ndarray:
+        return self._native.fits
+
+    def blendshapes(self) -> "dict[str, np.ndarray]":
+        """``{name: float64 (N, 3) displacement}``, one per tracked scan."""
+        return dict(zip(self.names, self._native.deltas))
+
+    def save(self, dir: PathLike) -> None:
+        """Writes exactly the folder ``fr expressions --out DIR`` writes (registered.obj,
+        blendshapes.glb, NAME/registered.obj, report.json, and what ``fr register`` writes for a
+        neutral registered here; with ``texture=True`` the neutral's texture). Each file is
+        written atomically."""
+        self._native.save(os.fspath(dir))
+
+
+ScanLike = Union[Mapping[str, MeshLike], Sequence[Tuple[str, MeshLike]]]
+
+
+def expressions(
+    src: MeshLike,
+    src_landmarks: Union[PathLike, Mapping[str, Any]],
+    neutral: MeshLike,
+    scans: ScanLike,
+    *,
+    registered: Union[None, PathLike, Registration] = None,
+    params: Optional[Mapping[str, Any]] = None,
+    texture: bool = False,
+    texture_size: int = 2048,
+    texture_padding: int = 16,
+    allow_missing_texture: bool = False,
+    src_basis: Optional[PathLike] = None,
+) -> Expressions:
+    """A person's own blendshapes from an expression session (``fr expressions``).
+
+    The neutral scan is registered as ``fr register`` does (or ``registered`` is reused), then
+    every expression scan is tracked from the neutral fit: the rigid head motion and the
+    expression, first as a combination of the expression prior's blendshapes carried onto the
+    fitted neutral, then each blendshape used reshaped by a smooth gain field.
+
+    Args:
+        src: the clean source face: a mesh file or an :class:`Mesh`.
+        src_landmarks: source landmarks: a file, its JSON as a dict, or ``{name: vertex_id}``.
+        neutral: the session's neutral scan (file or :class:`Mesh`).
+        scans: the expression scans of the same person: ``{name: scan}`` or a sequence of
+            ``(name, scan)`` pairs (names: 1-64 letters, digits, ``_`` or ``-``, unique; each
+            scan a file or an :class:`Mesh`).
+        registered: reuse a fit of the neutral instead of registering it: a folder written by
+            ``fr register`` (``--registered``) or a :class:`Registration`.
+        params: tracking parameters, the JSON of ``--config`` as a dict (any subset of fr-core's
+            ``TrackParams``; unknown fields are refused).
+        texture, texture_size, texture_padding, allow_missing_texture: the neutral's texture,
+            as ``--texture``, ``--texture-size``, ``--texture-padding``, ``--allow-missing-texture``.
+        src_basis: the expression prior's blendshapes (a GLB whose morph targets are on the
+            source's vertices), as ``--src-basis``; default: the built-in face prior's.
+
+    Returns:
+        An :class:`Expressions`; with file inputs ``save(dir)`` writes files bit-identical to
+        the CLI's. Nothing is written until :meth:`Expressions.save`. A scan that is rejected
+        (not the same person) or fails is left out and named in a ``RuntimeWarning`` and in
+        ``report["warnings"]``.
+
+    Raises:
+        BadInputError: a bad file or argument (the message names it: ``scans``, ``src``, …).
+        FrError: a runtime failure, or no scan tracked at all.
+    """
+    if isinstance(scans, Mapping):
+        pairs = list(scans.items())
+    elif isinstance(scans, (str, bytes, os.PathLike)) or not isinstance(scans, Sequence):
+        raise _bad("scans", "expected {name: scan} or a sequence of (name, scan) pairs")
+    else:
+        pairs = list(scans)
+    norm = []
+    for p in pairs:
+        if not (isinstance(p, tuple) and len(p) == 2 and isinstance(p[0], str)):
+            raise _bad("scans", f"expected (name, scan) pairs with str names, got {p!r:.80}")
+        norm.append((p[0], _path_or(p[1])))
+    if isinstance(registered, Registration):
+        registered = registered._native
+    native = _fr.expressions(
+        _path_or(src),
+        _path_or(src_landmarks),
+        _path_or(neutral),
+        norm,
+        _path_or(registered),
+        dict(params) if params is not None else None,
+        texture,
+        texture_size,
+        texture_padding,
+        allow_missing_texture,
+        os.fspath(src_basis) if src_basis is not None else None,
+    )
+    out = Expressions(native)
+    for w in out.report.get("warnings", []):
+        warnings.warn(w, RuntimeWarning, stacklevel=2)
+    return out
