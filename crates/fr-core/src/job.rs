@@ -135,6 +135,20 @@ pub struct JobInputs {
     pub prior: PriorSection,
 }
 
+impl JobInputs {
+    /// The job as the neutral of an expression session: fitted with the built-in prior's identity
+    /// modes only (a neutral face has no expression; fitted with the expression blendshapes too,
+    /// a neutral takes some of them — a lid a little wider, a squint — to absorb its identity,
+    /// and the session's tracked lids start from the wrong place). Other bases are kept.
+    pub fn for_neutral(mut self) -> JobInputs {
+        if self.prior.used == "builtin" {
+            self.basis = crate::prior::identity_modes(&self.basis);
+            self.prior.reason = Some("the neutral of an expression session: the built-in prior's identity modes only".into());
+        }
+        self
+    }
+}
+
 /// The report's `prior` section: which shape prior the fit used, and where its modes came from.
 #[derive(Debug, Clone, Serialize)]
 pub struct PriorSection {

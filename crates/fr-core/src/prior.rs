@@ -50,7 +50,16 @@ pub const IDENTITY_MODE_PREFIX: &str = "identity_";
 /// The expression blendshapes of a prior's basis (or of its transfer onto a source): every mode
 /// but the identity modes, in order.
 pub fn expression_modes(basis: &ShapeBasis) -> ShapeBasis {
-    let keep = |n: &String| !n.starts_with(IDENTITY_MODE_PREFIX);
+    select_modes(basis, |n| !n.starts_with(IDENTITY_MODE_PREFIX))
+}
+
+/// The identity modes of a prior's basis (or of its transfer onto a source), in order: the
+/// shape of a neutral face.
+pub fn identity_modes(basis: &ShapeBasis) -> ShapeBasis {
+    select_modes(basis, |n| n.starts_with(IDENTITY_MODE_PREFIX))
+}
+
+fn select_modes(basis: &ShapeBasis, keep: impl Fn(&str) -> bool) -> ShapeBasis {
     let (names, deltas) = basis.names.iter().zip(&basis.deltas).filter(|(n, _)| keep(n)).map(|(n, d)| (n.clone(), d.clone())).unzip();
     ShapeBasis { names, deltas }
 }

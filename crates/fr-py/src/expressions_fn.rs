@@ -229,7 +229,8 @@ fn session_inputs(
     let (neutral_input, source, source_landmarks, image) = match reuse {
         None => {
             let params = RegisterParams { mode: Mode::Refined, ..Default::default() };
-            let (job, _) = job_inputs(src, neutral, "neutral", slm, None, params, texture, false)?;
+            let (job, _) = job_inputs(src, neutral, "neutral", slm, None, params, texture, true)?;
+            let job = job.for_neutral();
             let image = image_of(neutral, &job.target);
             let (source, landmarks) = (job.source.clone(), job.source_landmarks.clone());
             (NeutralInput::Register(Box::new(job)), source, landmarks, image)

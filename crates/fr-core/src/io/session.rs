@@ -60,8 +60,8 @@ pub struct SessionFiles {
 
 impl SessionFiles {
     /// The neutral's registration, as the session runs it: `fr register` of the neutral scan,
-    /// refined, without the built-in face prior (the tracker's own prior, the blendshapes,
-    /// starts from a neutral fitted without it).
+    /// refined, with the built-in face prior (of which [`crate::job::JobInputs::for_neutral`]
+    /// keeps the identity modes).
     pub fn register_files(&self) -> RegisterFiles {
         RegisterFiles {
             src: self.src.clone(),
@@ -72,7 +72,7 @@ impl SessionFiles {
             config: None,
             mode: Mode::Refined,
             texture: self.texture,
-            prior: false,
+            prior: true,
             prior_cache: None,
         }
     }
@@ -126,7 +126,7 @@ pub fn read_session_inputs(files: &SessionFiles, out: Option<&Path>) -> Result<S
     let t_read = Instant::now();
     let (neutral, source) = match &files.registered {
         None => {
-            let job = read_job_inputs(&files.register_files(), out)?;
+            let job = read_job_inputs(&files.register_files(), out)?.for_neutral();
             let source = job.source.clone();
             (NeutralInput::Register(Box::new(job)), source)
         }
