@@ -165,6 +165,55 @@ impl Mesh {
         border
     }
 
+    /// Vertices of the outer border: the longest connected component of the border edges (see
+    /// [`Mesh::border_vertices`]) — of a face scan its crop, as opposed to the eye and mouth
+    /// openings and the holes inside it. All false without a border.
+    pub fn outer_border_vertices(&self) -> Vec<bool> {
+        let mut edges: Vec<(u32, u32)> =
+            self.triangles.iter().flat_map(|t| (0..3).map(move |k| (t[k].min(t[(k + 1) % 3]), t[k].max(t[(k + 1) % 3])))).collect();
+        edges.par_sort_unstable();
+        let mut border_edges = Vec::new();
+        let mut i = 0;
+        while i < edges.len() {
+            let mut j = i + 1;
+            while j < edges.len() && edges[j] == edges[i] {
+                j += 1;
+            }
+            if j - i != 2 {
+                border_edges.push(edges[i]);
+            }
+            i = j;
+        }
+        // Components of the border graph (union-find), each with its length.
+        let mut parent: Vec<u32> = (0..self.positions.len() as u32).collect();
+        fn root(parent: &mut [u32], mut v: u32) -> u32 {
+            while parent[v as usize] != v {
+                parent[v as usize] = parent[parent[v as usize] as usize];
+                v = parent[v as usize];
+            }
+            v
+        }
+        for &(a, b) in &border_edges {
+            let (ra, rb) = (root(&mut parent, a), root(&mut parent, b));
+            if ra != rb {
+                parent[ra.max(rb) as usize] = ra.min(rb);
+            }
+        }
+        let mut length = std::collections::BTreeMap::new();
+        for &(a, b) in &border_edges {
+            *length.entry(root(&mut parent, a)).or_insert(0.0) += self.positions[a as usize].distance(self.positions[b as usize]);
+        }
+        let mut outer = vec![false; self.positions.len()];
+        let Some((&longest, _)) = length.iter().max_by(|a, b| a.1.total_cmp(b.1).then(b.0.cmp(a.0))) else { return outer };
+        for &(a, b) in &border_edges {
+            if root(&mut parent, a) == longest {
+                outer[a as usize] = true;
+                outer[b as usize] = true;
+            }
+        }
+        outer
+    }
+
     /// Vertex adjacency (sorted, deduplicated neighbour lists).
     pub fn vertex_neighbors(&self) -> Vec<Vec<u32>> {
         let mut nb = vec![Vec::new(); self.positions.len()];
@@ -244,6 +293,38 @@ mod tests {
 
     fn tetra() -> Mesh {
         Mesh::new(vec![DVec3::ZERO, DVec3::X, DVec3::Y, DVec3::Z], vec![[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    }
+
+    /// A 6×6 grid of quads with the middle 2×2 quads cut out: an outer border and one hole.
+    fn grid_with_hole() -> Mesh {
+        let n = 7u32;
+        let positions = (0..n * n).map(|i| DVec3::new((i % n) as f64, (i / n) as f64, 0.0)).collect();
+        let mut triangles = Vec::new();
+        for y in 0..n - 1 {
+            for x in 0..n - 1 {
+                if (2..4).contains(&x) && (2..4).contains(&y) {
+                    continue;
+                }
+                let v = y * n + x;
+                triangles.push([v, v + 1, v + n + 1]);
+                triangles.push([v, v + n + 1, v + n]);
+            }
+        }
+        Mesh::new(positions, triangles)
+    }
+
+    #[test]
+    fn the_outer_border_is_the_longest_border_loop() {
+        let m = grid_with_hole();
+        let (all, outer) = (m.border_vertices(), m.outer_border_vertices());
+        let on_edge = |v: usize| v % 7 == 0 || v % 7 == 6 || v / 7 == 0 || v / 7 == 6;
+        for v in 0..49 {
+            assert_eq!(outer[v], on_edge(v), "vertex {v}");
+            // The hole's 8 rim vertices are border vertices, not outer ones.
+            let rim = (2..=4).contains(&(v % 7)) && (2..=4).contains(&(v / 7)) && v != 24;
+            assert_eq!(all[v], on_edge(v) || rim, "vertex {v}");
+        }
+        assert!(tetra().outer_border_vertices().iter().all(|&b| !b));
     }
 
     #[test]

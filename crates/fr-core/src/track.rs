@@ -77,8 +77,14 @@ pub struct StageParams {
     pub max_distance: f64,
     /// Pairs whose normals differ by more than this are rejected (radians). Default 35°.
     pub max_normal_angle: f64,
-    /// Reject correspondences on triangles touching the scan's border. Default true.
+    /// Reject correspondences on triangles touching the scan's outer border (its crop: the
+    /// model may extend beyond it). Default true.
     pub reject_border: bool,
+    /// With `reject_border`, reject those at the scan's inner borders too (the eye and mouth
+    /// openings, holes). Default false: a closing eyelid's evidence lies along the eye's
+    /// opening (rejecting it there, the fitted lids of session_000's eyes_closed closed about
+    /// half as far).
+    pub inner_borders: bool,
     /// With `reject_border`, still accept border pairs of the model's own border vertices (the
     /// rim of an eye or the mouth pairing with the same rim of the scan). Default false.
     pub pair_rims: bool,
@@ -100,6 +106,7 @@ impl Default for StageParams {
             max_distance: 0.08,
             max_normal_angle: 35f64.to_radians(),
             reject_border: true,
+            inner_borders: false,
             pair_rims: false,
             texture_weight: 0.0,
         }
@@ -567,12 +574,16 @@ pub fn track(source: &TrackSource, scan: &SurfaceTarget, texture: Option<&Textur
     if source.face.len() != n {
         return Err(Error::input("track", format!("face mask of {} vertices for a neutral of {n}", source.face.len())));
     }
+    // The pairs' border gate: the scan's outer border, or every border (`inner_borders`).
+    let outer = scan.mesh.outer_border_vertices();
+    let outer_scan = SurfaceTarget { border: &outer, ..*scan };
     let mut stages = Vec::new();
     let mut rest = source.neutral.positions.clone();
     let mut s = Similarity::IDENTITY;
     let mut active_modes = Vec::new();
     let mut stage = |name, rest: &[DVec3], basis: &ShapeBasis, s: &mut Similarity, p: &StageParams| -> Result<Vec<f64>> {
-        let fit = fit_stage(name, source.neutral, rest, basis, *s, scan, texture, p, params)?;
+        let pairing = if p.inner_borders { scan } else { &outer_scan };
+        let fit = fit_stage(name, source.neutral, rest, basis, *s, pairing, texture, p, params)?;
         *s = fit.scan_from_neutral;
         stages.push(fit.report);
         Ok(fit.coefficients)
