@@ -11,6 +11,7 @@
 //! | anything | | [`write_atomic`] (never over an input: [`same_file`]) |
 //! | a registration's output folder | [`output::read_register_folder`] | [`output::write_register_files`], [`output::write_report`] |
 //! | a registration job's inputs | [`job::read_job_inputs`] | [`job::write_job_folder`] |
+//! | an expression session's inputs and folder | [`session::read_session_inputs`] | [`session::write_session_folder`] |
 //!
 //! Principles:
 //! - **No panics on any input.** Every count a file announces is checked against [`Limits`]
@@ -49,6 +50,7 @@ mod obj;
 pub mod output;
 mod ply;
 pub mod prior;
+pub mod session;
 #[cfg(test)]
 mod tests;
 
@@ -248,7 +250,7 @@ pub fn save_png(path: impl AsRef<Path>, image: &image::RgbaImage) -> Result<()> 
 }
 
 /// `image` encoded as PNG (`path` names it in errors).
-pub(crate) fn png_bytes(image: &image::RgbaImage, path: &Path) -> Result<Vec<u8>> {
+pub fn png_bytes(image: &image::RgbaImage, path: &Path) -> Result<Vec<u8>> {
     let mut buf = Vec::new();
     image.write_to(&mut std::io::Cursor::new(&mut buf), image::ImageFormat::Png).map_err(|e| Error::input(display(path), format!("cannot encode PNG: {e}")))?;
     Ok(buf)
