@@ -372,6 +372,7 @@ pub fn animate(args: &AnimateArgs, started: Instant) -> Result<()> {
         morph_targets: targets,
         animation: Some(one_hot_animation(fields.len(), args.fps, "markers")),
         name: Some("animated".into()),
+        ..Default::default()
     };
     io::write_glb(&args.out, &rest, &options)?;
     let obj_frames = match &args.obj_frames {
@@ -471,7 +472,8 @@ pub fn retarget(args: &RetargetArgs, started: Instant) -> Result<()> {
     } else {
         (frames.names.iter().cloned().zip(fields.iter().cloned()).collect(), frames.animation.clone())
     };
-    let options = GlbOptions { texture_png: texture.clone(), morph_targets: targets, animation: anim.clone(), name: Some("retargeted".into()) };
+    let options =
+        GlbOptions { texture_png: texture.clone(), morph_targets: targets, animation: anim.clone(), name: Some("retargeted".into()), ..Default::default() };
     io::write_glb(&args.out, &fitted, &options)?;
     let obj_frames = match &args.obj_frames {
         Some(d) => {

@@ -257,6 +257,7 @@ fn neutral_fit(args: &ExpressionsArgs, source: &Mesh, limits: &io::Limits, start
                 // the face prior: with it the tracked lids do not close (see the closing note).
                 no_prior: true,
                 prior_cache: None,
+                confidence_colors: false,
                 quiet: true,
                 texture: args.texture.clone(),
             };

@@ -214,6 +214,7 @@ fn demo(d: &DemoArgs, started: Instant) -> Result<()> {
         config: None,
         no_prior: false,
         prior_cache: None,
+        confidence_colors: false,
         quiet: false,
         texture: texture::TextureOpts { texture: !d.no_texture, ..Default::default() },
     };

@@ -11,6 +11,7 @@ use fr_core::io::job::{self, RegisterFiles, TextureOptions};
 use fr_core::io::output::{self, RunInfo};
 use fr_core::job::TextureInput;
 use fr_core::pipeline::Mode;
+use fr_core::quality::QualitySummary;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::common::{rayon_threads, same_file, usage};
@@ -52,7 +53,7 @@ pub struct RegisterArgs {
     #[arg(long, value_enum, default_value_t = ModeArg::Refined)]
     pub mode: ModeArg,
     /// Output folder (created if missing): registered.obj, registered.glb,
-    /// landmarks_target.json, report.json.
+    /// landmarks_target.json, quality.json (per-vertex provenance and confidence), report.json.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
     /// Pipeline parameters as JSON (any subset of the fields of fr-core's `RegisterParams`, e.g.
@@ -69,6 +70,11 @@ pub struct RegisterArgs {
     /// else $XDG_CACHE_HOME/fr, else $HOME/.cache/fr).
     #[arg(long, value_name = "DIR")]
     pub prior_cache: Option<PathBuf>,
+    /// Also write the per-vertex confidence as COLOR_0 in registered.glb (red 0 → yellow →
+    /// green 1), for viewers that show vertex colours. `_FR_CONFIDENCE` and `_FR_PROVENANCE`
+    /// are always written.
+    #[arg(long)]
+    pub confidence_colors: bool,
     /// No progress output.
     #[arg(long)]
     pub quiet: bool,
@@ -91,6 +97,7 @@ impl RegisterArgs {
             mode: if self.mode == ModeArg::Seed { Mode::Seed } else { Mode::Refined },
             prior: !self.no_prior,
             prior_cache: self.prior_cache.clone(),
+            confidence_colors: self.confidence_colors,
             texture: t.texture.then_some(TextureOptions { size: t.texture_size, padding: t.texture_padding, allow_missing: t.allow_missing_texture }),
         }
     }
@@ -134,16 +141,7 @@ pub fn run(args: &RegisterArgs, started: Instant) -> Result<()> {
         eprintln!("warning: {w}");
     }
     if !args.quiet {
-        let e = &result.registration.report.surface_error;
-        eprintln!(
-            "fr: registered {} vertices in {:.2} s: surface error median {:.4} % of D ({:.3e} abs), {} face-area vertices; outputs in {}",
-            result.registration.fitted.positions.len(),
-            total_seconds,
-            100.0 * e.median,
-            e.median_abs,
-            e.count,
-            args.out.display()
-        );
+        eprintln!("{}", headline(result.registration.fitted.positions.len(), total_seconds, &result.registration.quality.summary, &args.out));
         if let Some(t) = &result.texture {
             crate::texture::summary(t, &args.out);
         }
@@ -169,4 +167,29 @@ fn check_out(args: &RegisterArgs, files: &RegisterFiles) -> Result<()> {
         return Err(usage(format!("--texture-size {}: must be 1..={}", args.texture.texture_size, fr_core::texture::MAX_TEXTURE_SIZE)));
     }
     Ok(())
+}
+
+/// The one-line summary: the surface error before the final projection (the figure that can
+/// fail), the projection's own figure, the provenance shares, the worst landmark and the number
+/// of warnings (printed above it, one a line). Every figure is the report's `summary`'s.
+pub fn headline(vertices: usize, seconds: f64, s: &QualitySummary, out: &std::path::Path) -> String {
+    let (b, a) = (&s.surface_error_before_projection, &s.surface_error_after_projection);
+    let pct = |x: f64| format!("{:.1} %", 100.0 * x);
+    let worst = s.worst_landmark.as_ref().map_or_else(|| "no landmarks".to_string(), |l| format!("worst landmark {} confidence {:.2}", l.name, l.confidence));
+    let warnings = match s.warnings.len() {
+        0 => "no warnings".to_string(),
+        1 => "1 warning".to_string(),
+        n => format!("{n} warnings"),
+    };
+    format!(
+        "fr: registered {vertices} vertices in {seconds:.2} s: surface error before the final projection median {:.4} % of D ({:.3e} abs, {} face-area vertices), after it {:.4} %; fitted {} / filled {} / rejected {}; {worst}; {warnings}; outputs in {}",
+        100.0 * b.median,
+        b.median_abs,
+        b.count,
+        100.0 * a.median,
+        pct(s.fitted_share),
+        pct(s.filled_share),
+        pct(s.rejected_share),
+        out.display()
+    )
 }

@@ -101,7 +101,7 @@ pub fn synthesize_and_write(
 ) -> Result<TextureSection> {
     let t0 = Instant::now();
     let (mut section, synth) = fr_core::job::texture_fitted(fitted, target, &tgt.display().to_string(), image, image_name, fallback, params)?;
-    output::write_fitted(out, fitted, Some(output::TextureImages { texture: &synth.image, coverage: &synth.coverage }))?;
+    output::write_fitted(out, fitted, Some(output::TextureImages { texture: &synth.image, coverage: &synth.coverage }), None)?;
     section.seconds = t0.elapsed().as_secs_f64();
     Ok(section)
 }
@@ -204,7 +204,7 @@ pub fn run(args: &TextureArgs, started: Instant) -> Result<()> {
             (s, OUTPUTS.to_vec())
         }
         TextureInput::Skipped(reason) => {
-            output::write_fitted(&args.out, &fitted, None)?;
+            output::write_fitted(&args.out, &fitted, None, None)?;
             (skipped(reason.clone(), params.clone(), args.quiet), vec!["registered.obj", "registered.glb", "report.json"])
         }
     };

@@ -131,6 +131,9 @@ pub struct JobInputs {
     pub texture: Option<(TextureInput, TextureParams)>,
     /// Which shape prior `basis` is, for the report.
     pub prior: PriorSection,
+    /// The output folder's `registered.glb` also gets `COLOR_0`, the confidence's colour
+    /// (`--confidence-colors`).
+    pub confidence_colors: bool,
 }
 
 /// The report's `prior` section: which shape prior the fit used, and where its modes came from.
@@ -153,7 +156,8 @@ impl PriorSection {
 
 /// What a job computed.
 pub struct JobResult {
-    /// The registration (fitted model, target landmarks, the pipeline's report).
+    /// The registration (fitted model, target landmarks, the pipeline's report, its quality:
+    /// per-vertex provenance and confidence with the headline, [`crate::quality`]).
     pub registration: Registration,
     /// The texture step's report section (`None` without a texture step).
     pub texture: Option<TextureSection>,
@@ -165,6 +169,8 @@ pub struct JobResult {
     pub texture_seconds: f64,
     /// Which shape prior the fit used.
     pub prior: PriorSection,
+    /// As [`JobInputs::confidence_colors`].
+    pub confidence_colors: bool,
 }
 
 /// Runs a job: the registration, then the texture step when asked for. `progress` gets the
@@ -190,5 +196,5 @@ pub fn run(inputs: &JobInputs, progress: Option<Progress>) -> Result<JobResult> 
             (Some(s), Some(synth))
         }
     };
-    Ok(JobResult { registration, texture, images, register_seconds, texture_seconds: t_tex.elapsed().as_secs_f64(), prior: inputs.prior.clone() })
+    Ok(JobResult { registration, texture, images, register_seconds, texture_seconds: t_tex.elapsed().as_secs_f64(), prior: inputs.prior.clone(), confidence_colors: inputs.confidence_colors })
 }

@@ -23,6 +23,7 @@
 //! | [`refine`] | dense non-rigid refinement after the landmark TPS |
 //! | [`texture`] | texture transfer: per-vertex UV transfer and texture map synthesis |
 //! | [`metrics`] | fitting error statistics |
+//! | [`quality`] | per-vertex provenance (fitted / filled / rejected) and confidence of a fit, and its headline |
 //! | [`mvc`] | mean value coordinates of region interiors w.r.t. their boundary loops |
 //! | [`animation`] | regions, marker training, markers → boundary → interior, retargeting |
 //! | [`pipeline`] | the stages composed, with documented parameters |
@@ -69,6 +70,7 @@ pub mod metrics;
 pub mod mvc;
 pub mod pipeline;
 pub mod prior;
+pub mod quality;
 pub mod refine;
 pub mod rigid;
 pub mod spatial;

@@ -18,6 +18,7 @@ use crate::correspondence::SurfaceTarget;
 use crate::icp::{self, Cloud, IcpParams, IcpTarget};
 use crate::landmarks::{self, LandmarkMatch, LandmarkSearchParams, SourceLandmark, TargetLandmark};
 use crate::metrics::{self, ErrorStats};
+use crate::quality::{self, Quality, QualityInput};
 use crate::refine::{self, Anchor, RefineParams, RefineStage};
 use crate::spatial::PointTree;
 use crate::tps::Tps;
@@ -268,8 +269,9 @@ pub struct RegisterReport {
     pub timings: Vec<Timing>,
     /// What was skipped and why.
     pub skipped: Vec<Skipped>,
-    /// What the run could not decide or vouch for (e.g. an ambiguous automatic alignment), one
-    /// sentence each; the CLI prints them on stderr.
+    /// What the run could not decide or vouch for (e.g. an ambiguous automatic alignment, a
+    /// large filled share, a weak landmark: the alignment's then [`crate::quality`]'s), one
+    /// sentence each; the CLI prints them on stderr. The same list as the quality summary's.
     pub warnings: Vec<String>,
 }
 
@@ -286,6 +288,12 @@ pub struct Registration {
     pub landmark_tps: Tps,
     /// Per fitted vertex: face area?
     pub face_area: Vec<bool>,
+    /// Positions before the final projection: after the refinement's TPS stages, before its
+    /// surface passes (the seed positions in seed mode).
+    pub pre_projection: Vec<DVec3>,
+    /// How good the fit is: per-vertex provenance and confidence, the filled and rejected
+    /// regions, the headline (`quality.json`; its warnings are `report.warnings`).
+    pub quality: Quality,
     /// Everything measured.
     pub report: RegisterReport,
 }
@@ -506,10 +514,10 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
         clock.stop("tps");
         let seed_err = metrics::surface_error(&seed_positions, &bvh, &target.triangles, &border, params.face_gate, diag);
 
-        let (positions, refine_stages, tps_err) = match params.mode {
+        let (positions, pre_projection, refine_stages, tps_err) = match params.mode {
             Mode::Seed => {
                 skipped.push(Skipped { stage: "refine".into(), reason: "mode seed: landmarks + TPS only".into() });
-                (seed_positions.clone(), Vec::new(), None)
+                (seed_positions.clone(), seed_positions.clone(), Vec::new(), None)
             }
             Mode::Refined => {
                 clock.start("refine");
@@ -517,7 +525,7 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
                 let r = refine::refine(rest, &seed_positions, &anchors, &rt, &params.refine)?;
                 clock.stop("refine");
                 let e = metrics::surface_error(&r.tps_positions, &bvh, &target.triangles, &border, params.face_gate, diag);
-                (r.positions, r.stages, Some(e.stats))
+                (r.positions, r.tps_positions, r.stages, Some(e.stats))
             }
         };
         if pass + 1 < passes {
@@ -528,9 +536,9 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
                 target_from_source = t;
             }
         }
-        state = Some((matches, landmark_tps, seed_positions, seed_err, positions, refine_stages, tps_err, basis_fit));
+        state = Some((matches, landmark_tps, seed_positions, seed_err, positions, pre_projection, refine_stages, tps_err, basis_fit));
     }
-    let Some((mut matches, landmark_tps, seed_positions, seed_err, positions, refine_stages, tps_err, basis_fit)) = state else {
+    let Some((mut matches, landmark_tps, seed_positions, seed_err, positions, pre_projection, refine_stages, tps_err, basis_fit)) = state else {
         return Err(Error::numerical("pipeline", "no pass ran"));
     };
     // The output landmarks: given ones as given; searched ones where their vertex ended, on the
@@ -564,6 +572,12 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
     let err = metrics::surface_error(&positions, &bvh, &target.triangles, &border, params.face_gate, diag);
     clock.stop("metrics");
 
+    clock.start("quality");
+    let rt = SurfaceTarget { mesh: target, bvh: &bvh, face_normals: &face_normals, border: &border };
+    let quality_input = QualityInput { source, fitted: &positions, pre_projection: &pre_projection, target: &rt, landmarks: &matches };
+    let quality = quality::assess(&quality_input, &params.refine, params.face_gate, &alignment_warnings);
+    clock.stop("quality");
+
     let report = RegisterReport {
         version: crate::VERSION,
         inputs: names.clone(),
@@ -587,7 +601,7 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
         face_area_vertices: err.stats.count,
         timings: clock.timings,
         skipped,
-        warnings: alignment_warnings,
+        warnings: quality.summary.warnings.clone(),
     };
     Ok(Registration {
         fitted: source.with_positions(positions),
@@ -595,6 +609,8 @@ pub fn register_with_basis(input: &RegisterInput, basis: Option<&ShapeBasis>, pa
         target_landmarks: matches.into_iter().map(|m| m.fitted.unwrap_or(m.target)).collect(),
         landmark_tps,
         face_area: err.face_area,
+        pre_projection,
+        quality,
         report,
     })
 }

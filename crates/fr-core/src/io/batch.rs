@@ -166,6 +166,7 @@ fn job_of(path: &Path, base: &Path, line: usize, row: Vec<(String, String)>) -> 
         texture: texture.then(TextureOptions::default),
         prior: true,
         prior_cache: None,
+        confidence_colors: false,
     };
     Ok(BatchJob { id, files })
 }

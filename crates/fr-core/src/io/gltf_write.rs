@@ -28,6 +28,23 @@ pub struct GlbOptions {
     pub animation: Option<MorphAnimation>,
     /// Name of the mesh and its node (default `"mesh"`).
     pub name: Option<String>,
+    /// Per-vertex quality of a fit, written as vertex attributes (see [`GlbQuality`]).
+    pub quality: Option<GlbQuality>,
+}
+
+/// Per-vertex quality written by [`write_glb`], one value per *position* vertex of the mesh:
+/// `_FR_CONFIDENCE` (SCALAR FLOAT), `_FR_PROVENANCE` (SCALAR UNSIGNED_BYTE, codes of
+/// [`crate::quality::Provenance::code`]; each element padded to 4 bytes, byteStride 4, as
+/// glTF requires of vertex attributes), and `COLOR_0` (VEC3 FLOAT, linear RGB: the confidence
+/// [`crate::quality::confidence_color`]) when `colors` is set.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GlbQuality {
+    /// Confidence in [0, 1] per vertex.
+    pub confidence: Vec<f32>,
+    /// Provenance code per vertex.
+    pub provenance: Vec<u8>,
+    /// Also write `COLOR_0` from the confidence.
+    pub colors: bool,
 }
 
 /// Writes `mesh` as a binary glTF (GLB) atomically.
@@ -67,6 +84,29 @@ impl Builder {
             target: target.map(Checked::Valid),
             extensions: None,
             extras: None,
+        })
+    }
+
+    /// A vertex attribute of one byte per vertex, each padded to 4 bytes (byteStride 4: glTF
+    /// requires vertex attribute elements aligned to 4 bytes).
+    fn u8_attribute(&mut self, v: &[u8]) -> Index<json::Accessor> {
+        let data: Vec<u8> = v.iter().flat_map(|&b| [b, 0, 0, 0]).collect();
+        let view = self.view(&data, Some(json::buffer::Target::ArrayBuffer));
+        self.root.buffer_views[view.value()].byte_stride = Some(json::buffer::Stride(4));
+        let (lo, hi) = (v.iter().copied().min().unwrap_or(0), v.iter().copied().max().unwrap_or(0));
+        self.root.push(json::Accessor {
+            buffer_view: Some(view),
+            byte_offset: None,
+            count: USize64::from(v.len()),
+            component_type: Checked::Valid(GenericComponentType(ComponentType::U8)),
+            extensions: None,
+            extras: None,
+            type_: Checked::Valid(Type::Scalar),
+            min: Some(json!([lo])),
+            max: Some(json!([hi])),
+            name: None,
+            normalized: false,
+            sparse: None,
         })
     }
 
@@ -121,6 +161,24 @@ fn to_raw(v: &Value) -> json::Extras {
     serde_json::value::to_raw_value(v).ok()
 }
 
+/// Adds the [`GlbQuality`] attributes of the GLB vertices (`original`: their position indices).
+fn add_quality(b: &mut Builder, attributes: &mut BTreeMap<Checked<json::mesh::Semantic>, Index<json::Accessor>>, q: &GlbQuality, original: &[u32]) {
+    let conf: Vec<f32> = original.iter().map(|&p| q.confidence[p as usize]).collect();
+    let (lo, hi) = conf.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, z), &c| (a.min(c), z.max(c)));
+    let bytes: Vec<u8> = conf.iter().flat_map(|c| c.to_le_bytes()).collect();
+    let bounds = (!conf.is_empty()).then(|| (json!([lo]), json!([hi])));
+    let acc = b.accessor(&bytes, conf.len(), ComponentType::F32, Type::Scalar, Some(json::buffer::Target::ArrayBuffer), bounds);
+    attributes.insert(Checked::Valid(json::mesh::Semantic::Extras("FR_CONFIDENCE".into())), acc);
+    let prov: Vec<u8> = original.iter().map(|&p| q.provenance[p as usize]).collect();
+    let acc = b.u8_attribute(&prov);
+    attributes.insert(Checked::Valid(json::mesh::Semantic::Extras("FR_PROVENANCE".into())), acc);
+    if q.colors {
+        let colors: Vec<[f32; 3]> = conf.iter().map(|&c| crate::quality::confidence_color(f64::from(c))).collect();
+        let acc = b.vec3(&colors, false);
+        attributes.insert(Checked::Valid(json::mesh::Semantic::Colors(0)), acc);
+    }
+}
+
 fn glb_bytes(path: &Path, mesh: &Mesh, options: &GlbOptions) -> Result<Vec<u8>> {
     let what = display(path);
     mesh.validate(&what)?;
@@ -160,6 +218,14 @@ fn glb_bytes(path: &Path, mesh: &Mesh, options: &GlbOptions) -> Result<Vec<u8>> 
             if w.iter().any(|x| !x.is_finite()) {
                 return Err(bad(format!("animation `{}`: frame {f} has a non-finite weight", a.name)));
             }
+        }
+    }
+    if let Some(q) = &options.quality {
+        if q.confidence.len() != n || q.provenance.len() != n {
+            return Err(bad(format!("quality attributes: {} confidences and {} provenance codes for {n} vertices", q.confidence.len(), q.provenance.len())));
+        }
+        if let Some(i) = q.confidence.iter().position(|c| !c.is_finite()) {
+            return Err(bad(format!("quality attributes: confidence {i} is not finite")));
         }
     }
     if let Some(png) = &options.texture_png {
@@ -229,6 +295,9 @@ fn glb_bytes(path: &Path, mesh: &Mesh, options: &GlbOptions) -> Result<Vec<u8>> 
             .collect();
         let acc = b.accessor(&bytes, n_glb, ComponentType::F32, Type::Vec2, Some(json::buffer::Target::ArrayBuffer), None);
         attributes.insert(Checked::Valid(json::mesh::Semantic::TexCoords(0)), acc);
+    }
+    if let Some(q) = &options.quality {
+        add_quality(&mut b, &mut attributes, q, &original);
     }
     let idx_bytes: Vec<u8> = indices.iter().flat_map(|i| i.to_le_bytes()).collect();
     let idx_acc = b.accessor(&idx_bytes, indices.len(), ComponentType::U32, Type::Scalar, Some(json::buffer::Target::ElementArrayBuffer), None);

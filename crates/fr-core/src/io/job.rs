@@ -56,6 +56,8 @@ pub struct RegisterFiles {
     pub prior: bool,
     /// `--prior-cache`: the folder of cached prior transfers (`None`: [`super::prior::default_cache_dir`]).
     pub prior_cache: Option<PathBuf>,
+    /// `--confidence-colors`: `registered.glb` also gets `COLOR_0`, the confidence's colour.
+    pub confidence_colors: bool,
 }
 
 impl RegisterFiles {
@@ -99,6 +101,9 @@ impl RegisterFiles {
         if !self.prior {
             a.push("--no-prior".into());
         }
+        if self.confidence_colors {
+            a.push("--confidence-colors".into());
+        }
         if let Some(t) = &self.texture {
             a.push("--texture".into());
             a.extend(["--texture-size".into(), t.size.to_string(), "--texture-padding".into(), t.padding.to_string()]);
@@ -139,7 +144,7 @@ pub fn read_job_inputs(files: &RegisterFiles, out: Option<&Path>) -> Result<JobI
         target: display(&files.tgt),
         target_landmarks: files.tgt_landmarks.as_deref().map(display),
     };
-    Ok(JobInputs { source, source_landmarks, target, target_landmarks, basis, params, names, texture, prior })
+    Ok(JobInputs { source, source_landmarks, target, target_landmarks, basis, params, names, texture, prior, confidence_colors: files.confidence_colors })
 }
 
 /// The shape basis the fit uses: the `src_basis` files', else the built-in prior carried onto
@@ -262,6 +267,7 @@ pub fn job_report<'a>(
         register_seconds: result.register_seconds,
         write_seconds: t.write,
         prior: &result.prior,
+        summary: &result.registration.quality.summary,
         registration: &result.registration.report,
         texture: result.texture.as_ref(),
         input_hash,
@@ -272,7 +278,7 @@ pub fn job_report<'a>(
 pub fn write_job_files(dir: &Path, result: &JobResult) -> Result<()> {
     let images = result.images.as_ref().map(|s| TextureImages { texture: &s.image, coverage: &s.coverage });
     let reg = &result.registration;
-    output::write_register_files(dir, &reg.fitted, &reg.target_landmarks, images)
+    output::write_register_files(dir, &reg.fitted, &reg.target_landmarks, images, &reg.quality, result.confidence_colors)
 }
 
 /// Writes a job's folder into `dir`: every output file, then the report ([`job_report`]).

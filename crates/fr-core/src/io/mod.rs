@@ -56,7 +56,7 @@ pub use animation::{read_marker_csv, read_markers, read_obj_frames, read_regions
 // The animation stage's types and checks, where they were before they moved to their stage.
 pub use crate::animation::{Marker, MarkerTrajectories, MorphAnimation, RegionFile, RegionSpec, check_markers, check_region_file};
 pub use gltf_read::{MorphSet, read_glb_morph_targets, read_glb_morph_targets_default, read_shape_basis};
-pub use gltf_write::{GlbOptions, write_glb};
+pub use gltf_write::{GlbOptions, GlbQuality, write_glb};
 pub use landmarks::{
     read_source_landmarks, read_target_landmarks, source_landmarks_from_json, target_landmarks_from_json, write_source_landmarks, write_target_landmarks,
 };

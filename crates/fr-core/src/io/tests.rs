@@ -149,6 +149,7 @@ fn glb_morph_targets_and_animation_round_trip() {
         morph_targets: vec![("jawOpen".into(), t0.clone()), ("smile".into(), t1.clone())],
         animation: Some(anim.clone()),
         name: Some("square".into()),
+        quality: None,
     };
     let p = d.join("morph.glb");
     write_glb(&p, &m, &opts).unwrap();
@@ -356,7 +357,8 @@ fn shared_landmark_files_read_in_both_formats() {
 }
 
 /// Writes GLBs for the Khronos validator (`node scripts/validate_gltf.mjs <files>`): the ICT
-/// face with its 53 targets, animation and a texture, and the small square. Kept in
+/// face with its 53 targets, animation, a texture and the quality attributes (`_FR_CONFIDENCE`,
+/// `_FR_PROVENANCE`, `COLOR_0`), and the small square. Kept in
 /// `$TMPDIR/fr-io-validator/`.
 #[test]
 fn write_sample_glbs_for_the_validator() {
@@ -370,6 +372,11 @@ fn write_sample_glbs_for_the_validator() {
         morph_targets: set.names.iter().cloned().zip(set.deltas.iter().cloned()).collect(),
         animation: set.animation.clone(),
         name: Some("ict_face".into()),
+        quality: Some(GlbQuality {
+            confidence: (0..obj.positions.len()).map(|i| (i % 101) as f32 / 100.0).collect(),
+            provenance: (0..obj.positions.len()).map(|i| (i % 3) as u8).collect(),
+            colors: true,
+        }),
     };
     let p = d.join("ict_sample.glb");
     write_glb(&p, &obj, &opts).unwrap();
@@ -388,6 +395,7 @@ fn write_sample_glbs_for_the_validator() {
         morph_targets: vec![("a".into(), vec![DVec3::X; 4])],
         animation: Some(MorphAnimation { name: "a".into(), times: vec![0.0, 1.0], weights: vec![vec![0.0], vec![1.0]] }),
         name: None,
+        quality: None,
     };
     write_glb(d.join("square_sample.glb"), &m, &opts).unwrap();
 }
@@ -498,6 +506,7 @@ fn small_glb(d: &Path) -> Vec<u8> {
         morph_targets: vec![("a".into(), vec![DVec3::Y; 4])],
         animation: Some(MorphAnimation { name: "a".into(), times: vec![0.0, 1.0], weights: vec![vec![0.0], vec![1.0]] }),
         name: None,
+        quality: None,
     };
     write_glb(&p, &seam_square(), &opts).unwrap();
     std::fs::read(&p).unwrap()
@@ -812,4 +821,53 @@ fn save_png_round_trip() {
     let p = d.join("t.png");
     save_png(&p, &img).unwrap();
     assert_eq!(load_texture(&TextureRef::File(p), &Limits::default()).unwrap(), img);
+}
+
+#[test]
+fn quality_attributes_follow_the_seam_split_vertices_and_bad_ones_are_refused() {
+    let d = tmp_dir("quality");
+    let m = seam_square();
+    let n = m.positions.len();
+    let q = GlbQuality { confidence: (0..n).map(|i| 0.25 * i as f32).collect(), provenance: (0..n).map(|i| (i % 3) as u8).collect(), colors: false };
+    let p = d.join("q.glb");
+    write_glb(&p, &m, &GlbOptions { quality: Some(q.clone()), ..Default::default() }).unwrap();
+    let (doc, buffers, _) = gltf::import(&p).unwrap();
+    let prim = doc.meshes().next().unwrap().primitives().next().unwrap();
+    let original: Vec<u32> =
+        serde_json::from_str::<serde_json::Value>(doc.meshes().next().unwrap().extras().as_ref().unwrap().get()).unwrap()["original_vertex_index"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap() as u32)
+            .collect();
+    let bytes = |name: &str| -> (Vec<u8>, usize, gltf::accessor::DataType) {
+        let (_, a) = prim.attributes().find(|(s, _)| s.to_string() == name).unwrap_or_else(|| panic!("{name} missing"));
+        let v = a.view().unwrap();
+        let stride = v.stride().unwrap_or(a.size());
+        let b = &buffers[v.buffer().index()].0[v.offset() + a.offset()..];
+        ((0..a.count()).flat_map(|k| b[k * stride..k * stride + a.size()].to_vec()).collect(), stride, a.data_type())
+    };
+    let (conf, _, t) = bytes("_FR_CONFIDENCE");
+    assert_eq!(t, gltf::accessor::DataType::F32);
+    let conf: Vec<f32> = conf.chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let (prov, stride, t) = bytes("_FR_PROVENANCE");
+    assert_eq!((t, stride), (gltf::accessor::DataType::U8, 4), "unsigned bytes, each element aligned to 4 bytes");
+    assert!(original.len() > n, "the square is seam-split");
+    for (k, &o) in original.iter().enumerate() {
+        assert_eq!((conf[k], prov[k]), (q.confidence[o as usize], q.provenance[o as usize]), "GLB vertex {k}");
+    }
+    assert!(prim.attributes().all(|(s, _)| s != gltf::Semantic::Colors(0)), "COLOR_0 only when asked");
+    write_glb(&p, &m, &GlbOptions { quality: Some(GlbQuality { colors: true, ..q.clone() }), ..Default::default() }).unwrap();
+    let (doc, ..) = gltf::import(&p).unwrap();
+    assert!(doc.meshes().next().unwrap().primitives().next().unwrap().attributes().any(|(s, _)| s == gltf::Semantic::Colors(0)));
+    assert_eq!(crate::quality::confidence_color(0.0), [1.0, 0.0, 0.0]);
+    assert_eq!(crate::quality::confidence_color(0.5), [1.0, 1.0, 0.0]);
+    assert_eq!(crate::quality::confidence_color(1.0), [0.0, 1.0, 0.0]);
+    // Wrong counts and non-finite values: an error naming the file, nothing written.
+    let bad = d.join("bad.glb");
+    let short = GlbQuality { provenance: vec![0; n - 1], ..q.clone() };
+    assert!(err_text(write_glb(&bad, &m, &GlbOptions { quality: Some(short), ..Default::default() })).contains("bad.glb"));
+    let nan = GlbQuality { confidence: vec![f32::NAN; n], ..q };
+    assert!(err_text(write_glb(&bad, &m, &GlbOptions { quality: Some(nan), ..Default::default() })).contains("not finite"));
+    assert!(!bad.exists());
 }
