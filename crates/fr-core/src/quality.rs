@@ -3,8 +3,8 @@
 //!
 //! **Coverage.** A scan vouches for the surface only near its samples. Let ℓ be the scan's
 //! sample spacing where the face lies on it: the median edge length of the scan triangles
-//! that the fitted vertices' closest points fall on (all the scan's edges when none is within
-//! the projection gate). A fitted vertex `xᵢ` is *covered* when both hold:
+//! whose corners all lie within the projection gate of the fitted surface (all the scan's
+//! triangles when none does). A fitted vertex `xᵢ` is *covered* when both hold:
 //! - *fit → scan*: a scan vertex lies within `K·ℓ` of `xᵢ` ([`COVERAGE_REACH`] `K`);
 //! - *scan → fit*: a scan vertex within `K·ℓ` of the fitted surface maps, through its closest
 //!   point on the fitted mesh (barycentric on the fitted triangle), to a point of the source's
@@ -22,6 +22,14 @@
 //!   touches the scan's border when `reject_border`) is accepted;
 //! - `rejected`: covered, but the pair is refused: no scan point within the gate (an outlier
 //!   the fit did not pin), a normal that disagrees, or the scan's border.
+//!
+//! A refused vertex's position is the fill's, not the data's: where a fit slid a part of the
+//! face without data onto the scan's edge, that position lies on the scan although the vertex
+//! does not. So a vertex refused in the first round is checked again (fit → scan) at the
+//! position its fitted neighbourhood predicts: the similarity (Umeyama) that maps the rest
+//! positions of its [`NEIGHBOURHOOD`] nearest fitted vertices (rest frame) onto their fitted
+//! positions, applied to its own rest position; beyond `K·ℓ` of every scan vertex there, it is
+//! `filled`.
 //!
 //! **Confidence** `cᵢ ∈ [0, 1]` turns an uncertainty `σᵢ` of the vertex's correspondence (a
 //! length, relative to D) into `cᵢ = 1 / (1 + (σᵢ / σ₀)²)`, `σ₀ = g_p / 4` (`g_p` the projection
@@ -246,6 +254,9 @@ pub struct Quality {
 /// triangles are irregular (edges up to about 1.5× the median), so 1.6 edges. (The shared
 /// cases define their covered vertices the same way: within 1.6 median edges of a scan vertex.)
 pub const COVERAGE_REACH: f64 = 1.6;
+/// Fitted vertices whose rest→fitted similarity predicts where a refused vertex belongs
+/// (module docs): about four vertex rings around it.
+pub const NEIGHBOURHOOD: usize = 60;
 /// Smallest piece listed in [`Regions::pieces`], as a share of the source's vertices.
 pub const MIN_REGION_SHARE: f64 = 0.005;
 /// A filled share above this warns.
@@ -299,17 +310,20 @@ pub fn assess(input: &QualityInput, refine: &RefineParams, face_gate: f64, warni
 fn classify(input: &QualityInput, rp: &RefineParams, diag: f64) -> (Vec<Provenance>, f64) {
     let (t, source, x) = (input.target, input.source, input.fitted);
     let gates = Gates { distance_abs: rp.projection_max_distance * diag, cos_min: rp.max_normal_angle.cos(), reject_border: rp.reject_border };
-    let spacing = scan_spacing(t, x, gates.distance_abs);
+    // Every scan vertex near the fitted surface, with its closest point there.
+    let fitted_bvh = Bvh::new(x, &source.triangles);
+    let near = fitted_bvh.closest_points(&t.mesh.positions, rp.max_distance.max(rp.projection_max_distance) * diag);
+    let spacing = scan_spacing(t.mesh, &near, gates.distance_abs);
     let reach = COVERAGE_REACH * spacing;
     // Fit → scan: a scan vertex within K·ℓ.
     let scan_tree = PointTree::new(&t.mesh.positions);
     let near_scan: Vec<bool> = x.par_iter().map(|&p| scan_tree.nearest(p).is_some_and(|(_, d2)| d2.sqrt() <= reach)).collect();
-    // Scan → fit: the scan vertices near the fitted surface, carried to the source's rest frame.
-    let fitted_bvh = Bvh::new(x, &source.triangles);
-    let rest: Vec<DVec3> = fitted_bvh
-        .closest_points(&t.mesh.positions, reach)
-        .into_iter()
+    // Scan → fit: the scan vertices within K·ℓ of the fitted surface, carried to the source's
+    // rest frame.
+    let rest: Vec<DVec3> = near
+        .iter()
         .flatten()
+        .filter(|h| h.distance <= reach)
         .map(|h| {
             let [a, b, c] = source.triangles[h.triangle as usize].map(|v| source.positions[v as usize]);
             h.barycentric.x * a + h.barycentric.y * b + h.barycentric.z * c
@@ -331,31 +345,53 @@ fn classify(input: &QualityInput, rp: &RefineParams, diag: f64) -> (Vec<Provenan
             }
         })
         .collect();
-    (provenance, spacing)
+    (predicted_filled(source, x, provenance, &scan_tree, reach), spacing)
 }
 
-/// ℓ of the module docs (target units): the median edge length of the scan triangles that the
-/// fitted positions' closest points within `gate_abs` lie on; of all the scan's edges when none
-/// does. 0 for a scan without triangles.
-fn scan_spacing(t: &SurfaceTarget, x: &[DVec3], gate_abs: f64) -> f64 {
-    let mut tris: Vec<u32> = t.bvh.closest_points(x, gate_abs).into_iter().flatten().map(|h| h.triangle).collect();
-    tris.sort_unstable();
-    tris.dedup();
-    let all: Vec<u32>;
-    let tris = if tris.is_empty() {
-        all = (0..t.mesh.triangles.len() as u32).collect();
-        &all
-    } else {
-        &tris
+/// ℓ of the module docs (target units): the median edge length of the scan triangles whose
+/// corners all lie within `gate_abs` of the fitted surface (`near`: each scan vertex's closest
+/// fitted point); of all the scan's triangles when none does. 0 for a scan without triangles.
+fn scan_spacing(scan: &Mesh, near: &[Option<crate::bvh::ClosestPoint>], gate_abs: f64) -> f64 {
+    let on_face = |f: &[u32; 3]| f.iter().all(|&v| near[v as usize].is_some_and(|h| h.distance <= gate_abs));
+    let lengths = |keep: &dyn Fn(&[u32; 3]) -> bool| -> Vec<f64> {
+        scan.triangles
+            .iter()
+            .filter(|f| keep(f))
+            .flat_map(|f| {
+                let [a, b, c] = f.map(|v| scan.positions[v as usize]);
+                [a.distance(b), b.distance(c), c.distance(a)]
+            })
+            .collect()
     };
-    let mut lengths: Vec<f64> = tris
-        .iter()
-        .flat_map(|&f| {
-            let [a, b, c] = t.mesh.corners(f as usize);
-            [a.distance(b), b.distance(c), c.distance(a)]
+    let mut l = lengths(&on_face);
+    if l.is_empty() {
+        l = lengths(&|_| true);
+    }
+    median(&mut l)
+}
+
+/// The refused vertices whose fitted neighbourhood puts them beyond `reach` of every scan
+/// vertex become `filled` (module docs).
+fn predicted_filled(source: &Mesh, x: &[DVec3], mut provenance: Vec<Provenance>, scan_tree: &PointTree, reach: f64) -> Vec<Provenance> {
+    let fitted: Vec<u32> = (0..x.len() as u32).filter(|&i| provenance[i as usize] == Provenance::Fitted).collect();
+    if fitted.len() < 4 {
+        return provenance;
+    }
+    let rest_tree = PointTree::new(&fitted.iter().map(|&i| source.positions[i as usize]).collect::<Vec<_>>());
+    let filled: Vec<usize> = (0..x.len())
+        .into_par_iter()
+        .filter(|&i| provenance[i] == Provenance::Rejected)
+        .filter(|&i| {
+            let near = rest_tree.nearest_n(source.positions[i], NEIGHBOURHOOD);
+            let (from, to): (Vec<DVec3>, Vec<DVec3>) = near.iter().map(|&(k, _)| fitted[k as usize] as usize).map(|v| (source.positions[v], x[v])).unzip();
+            let Ok(sim) = crate::rigid::umeyama(&from, &to, None) else { return false };
+            scan_tree.nearest(sim.apply(source.positions[i])).is_some_and(|(_, d2)| d2.sqrt() > reach)
         })
         .collect();
-    median(&mut lengths)
+    for i in filled {
+        provenance[i] = Provenance::Filled;
+    }
+    provenance
 }
 
 /// `s` of the module docs: the median ratio of fitted to rest edge length over the source's

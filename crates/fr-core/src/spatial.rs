@@ -65,6 +65,13 @@ impl PointTree {
         run_in_order(order, |i| ps[i], |_, p| self.nearest(p))
     }
 
+    /// The `k` nearest points to `p`, nearest first: `(index, squared distance)`; fewer when the
+    /// tree has fewer points, none when `k` is 0 or the tree is empty.
+    pub fn nearest_n(&self, p: DVec3, k: usize) -> Vec<(u32, f64)> {
+        let (Some(tree), Some(k)) = (&self.tree, std::num::NonZeroUsize::new(k)) else { return Vec::new() };
+        tree.query(&p.to_array()).nearest_n::<SquaredEuclidean<f64>>(k).execute().into_iter().map(|r| (r.item, r.distance)).collect()
+    }
+
     /// Indices of all points within `radius_abs` of `p` (unsorted).
     pub fn within(&self, p: DVec3, radius_abs: f64) -> Vec<u32> {
         let Some(tree) = &self.tree else { return Vec::new() };
