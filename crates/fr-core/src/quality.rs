@@ -36,7 +36,7 @@
 //! gate relative to D):
 //!
 //! ```text
-//! σᵢ = σ_fit · (1 + (rᵢ + oᵢ) / R + min(dᵢ, g_p) / g_p)
+//! σᵢ = σ_fit · (1 + (rᵢ + oᵢ) / R + min(dᵢ, g_p) / g_p + exp(−eᵢ / W))
 //! ```
 //!
 //! - `σ_fit`: the fit's own scale of misfit, the median surface error *before* the final
@@ -51,7 +51,10 @@
 //!   fitted region: 0 for fitted vertices, growing into a hole or a crop;
 //! - `dᵢ`: the distance of the vertex's position before the final projection to the scan (`g_p`
 //!   where there is none within the TPS stages' gate): where the smooth fit disagrees with the
-//!   scan.
+//!   scan;
+//! - `eᵢ`: the geodesic depth inside the fitted region (rest frame, relative to the source
+//!   diagonal; 0 outside it): a vertex at the edge of the data is held from one side only.
+//!   `W` = [`EDGE_WIDTH`].
 //!
 //! `cᵢ` falls monotonically with each of them. Everything is deterministic (no randomness, no
 //! thread-count dependence).
@@ -273,6 +276,9 @@ pub const WARN_PRE_PROJECTION_MEDIAN: f64 = 0.25;
 /// `R` of the module docs: how far (relative to the source diagonal) from a landmark the
 /// uncertainty doubles; about the spacing of the 68 iBUG landmarks over a face.
 pub const LANDMARK_REACH: f64 = 0.05;
+/// `W` of the module docs: the depth (relative to the source diagonal) into the fitted region
+/// over which the edge term falls by e; about one vertex ring of a face model.
+pub const EDGE_WIDTH: f64 = 0.01;
 /// Least `σ_fit` (relative to D): below it a fit's distance to the scan is sampling noise.
 pub const SIGMA_FIT_FLOOR: f64 = 1e-4;
 
@@ -294,8 +300,9 @@ pub fn assess(input: &QualityInput, refine: &RefineParams, face_gate: f64, warni
     let uncertainty: Vec<f64> = (0..provenance.len())
         .map(|i| {
             let outside = edge[i].map_or(1.0, |e| (-e).max(0.0));
+            let inside = edge[i].map_or(0.0, |e| e.max(0.0));
             let r = landmark_distance[i].unwrap_or(0.0);
-            sigma_fit * (1.0 + (r + outside) / LANDMARK_REACH + pre[i].map_or(1.0, |d| d.min(g_p) / g_p))
+            sigma_fit * (1.0 + (r + outside) / LANDMARK_REACH + pre[i].map_or(1.0, |d| d.min(g_p) / g_p) + (-inside / EDGE_WIDTH).exp())
         })
         .collect();
     let confidence = uncertainty.iter().map(|s| 1.0 / (1.0 + (s / (0.25 * g_p)).powi(2))).collect();
@@ -310,20 +317,26 @@ pub fn assess(input: &QualityInput, refine: &RefineParams, face_gate: f64, warni
 fn classify(input: &QualityInput, rp: &RefineParams, diag: f64) -> (Vec<Provenance>, f64) {
     let (t, source, x) = (input.target, input.source, input.fitted);
     let gates = Gates { distance_abs: rp.projection_max_distance * diag, cos_min: rp.max_normal_angle.cos(), reject_border: rp.reject_border };
+    // The scan's samples: its vertices that a triangle uses.
+    let mut used = vec![false; t.mesh.positions.len()];
+    for &v in t.mesh.triangles.iter().flatten() {
+        used[v as usize] = true;
+    }
+    let samples: Vec<DVec3> = t.mesh.positions.iter().zip(&used).filter(|&(_, &u)| u).map(|(&p, _)| p).collect();
     // Every scan vertex near the fitted surface, with its closest point there.
     let fitted_bvh = Bvh::new(x, &source.triangles);
     let near = fitted_bvh.closest_points(&t.mesh.positions, rp.max_distance.max(rp.projection_max_distance) * diag);
     let spacing = scan_spacing(t.mesh, &near, gates.distance_abs);
     let reach = COVERAGE_REACH * spacing;
-    // Fit → scan: a scan vertex within K·ℓ.
-    let scan_tree = PointTree::new(&t.mesh.positions);
+    // Fit → scan: a scan sample within K·ℓ.
+    let scan_tree = PointTree::new(&samples);
     let near_scan: Vec<bool> = x.par_iter().map(|&p| scan_tree.nearest(p).is_some_and(|(_, d2)| d2.sqrt() <= reach)).collect();
     // Scan → fit: the scan vertices within K·ℓ of the fitted surface, carried to the source's
     // rest frame.
     let rest: Vec<DVec3> = near
         .iter()
-        .flatten()
-        .filter(|h| h.distance <= reach)
+        .zip(&used)
+        .filter_map(|(h, &u)| h.filter(|h| u && h.distance <= reach))
         .map(|h| {
             let [a, b, c] = source.triangles[h.triangle as usize].map(|v| source.positions[v as usize]);
             h.barycentric.x * a + h.barycentric.y * b + h.barycentric.z * c
@@ -682,6 +695,7 @@ mod tests {
         assert!(filled.iter().any(|r| !r.at_border && r.place != "centre" && r.vertices == 49), "{filled:?}");
         assert!(q.summary.warnings.iter().any(|w| w.contains("was filled: the scan is cropped at the")), "{:?}", q.summary.warnings);
         assert!(q.summary.warnings.iter().any(|w| w.contains("a hole in the scan")), "{:?}", q.summary.warnings);
+        assert_eq!(q.summary.warnings[0], "the alignment's own", "the registration's own warnings first");
     }
 
     #[test]
@@ -728,6 +742,36 @@ mod tests {
         let w = q.summary.worst_landmark.as_ref().unwrap();
         assert_eq!((w.name.as_str(), w.confidence), ("weak", 0.2));
         assert!(q.summary.warnings.iter().any(|w| w.contains("landmark weak")));
+    }
+
+    #[test]
+    fn a_part_squeezed_onto_the_crop_is_filled_not_fitted() {
+        // The scan ends at x = 0.6 (its vertices beyond are unused); the fit squeezed the
+        // source's x > 0.5 into [0.5, 0.625], so every vertex lies within reach of a scan
+        // vertex. Those it put on the scan's border (x ≥ 0.85, pairs refused) are filled where
+        // their fitted neighbourhood puts them.
+        let target = grid(81, -1.0, 1.0, |x, _| x < 0.6);
+        let source = grid(41, -1.0, 1.0, |_, _| true);
+        let bvh = Bvh::from_mesh(&target);
+        let (face_normals, border) = (target.face_normals(), target.border_vertices());
+        let rt = SurfaceTarget { mesh: &target, bvh: &bvh, face_normals: &face_normals, border: &border };
+        let squeeze = |p: DVec3| if p.x > 0.5 { DVec3::new(0.5 + 0.25 * (p.x - 0.5), p.y, 0.0) } else { p };
+        let fitted: Vec<DVec3> = source.positions.iter().map(|&p| squeeze(p)).collect();
+        let input = QualityInput { source: &source, fitted: &fitted, pre_projection: &fitted, target: &rt, landmarks: &[] };
+        let q = assess(&input, &RefineParams::default(), 0.02, &[]);
+        assert!(q.summary.filled_share > 0.1, "{}", q.summary.filled_share);
+        let reach = COVERAGE_REACH * q.summary.scan_spacing * target.bounds().diagonal();
+        let tree = PointTree::new(&target.positions.iter().copied().filter(|p| p.x <= 0.6 + 1e-9).collect::<Vec<_>>());
+        for (i, p) in source.positions.iter().enumerate() {
+            assert!(tree.nearest(fitted[i]).unwrap().1.sqrt() <= reach, "vertex {i} is near the scan");
+            let k = q.vertices.provenance[i];
+            if p.x >= 0.85 {
+                assert_eq!(k, Provenance::Filled, "x = {}", p.x);
+            } else if p.x.abs() <= 0.45 && p.y.abs() <= 0.9 {
+                assert_eq!(k, Provenance::Fitted, "x = {}", p.x);
+            }
+        }
+        assert!(q.summary.warnings.iter().any(|w| w.contains("was filled: the scan is cropped at the +x side")), "{:?}", q.summary.warnings);
     }
 
     #[test]
