@@ -264,8 +264,9 @@ pub const NEIGHBOURHOOD: usize = 60;
 pub const MIN_REGION_SHARE: f64 = 0.005;
 /// A filled share above this warns.
 pub const WARN_FILLED_SHARE: f64 = 0.10;
-/// A rejected share above this warns.
-pub const WARN_REJECTED_SHARE: f64 = 0.10;
+/// A rejected share above this warns (a complete scan refuses about a tenth of the face: the
+/// bands along its own borders and the face's openings).
+pub const WARN_REJECTED_SHARE: f64 = 0.25;
 /// A single filled hole above this share warns.
 pub const WARN_REGION_SHARE: f64 = 0.02;
 /// A landmark whose match has less confidence than this warns.

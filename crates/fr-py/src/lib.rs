@@ -338,6 +338,12 @@ impl Registration {
         self.result.images.as_ref().map(|s| image_array(py, &s.image))
     }
 
+    /// `quality.json` as JSON text.
+    #[getter]
+    fn quality_json(&self) -> String {
+        serde_json::to_string(&self.result.registration.quality).unwrap_or_default()
+    }
+
     /// Writes the folder `fr register --out DIR` writes.
     fn save(&self, py: Python<'_>, dir: PathBuf) -> PyResult<()> {
         py.detach(|| -> fr_core::Result<()> {
@@ -350,7 +356,7 @@ impl Registration {
 
 /// `fr.register`: see `python/fr/__init__.py`.
 #[pyfunction]
-#[pyo3(signature = (src, tgt, src_landmarks, tgt_landmarks=None, params=None, mode="refined", texture=false, texture_size=2048, texture_padding=16, allow_missing_texture=false))]
+#[pyo3(signature = (src, tgt, src_landmarks, tgt_landmarks=None, params=None, mode="refined", texture=false, texture_size=2048, texture_padding=16, allow_missing_texture=false, confidence_colors=false))]
 #[allow(clippy::too_many_arguments)]
 fn register<'py>(
     py: Python<'py>,
@@ -364,6 +370,7 @@ fn register<'py>(
     texture_size: u32,
     texture_padding: u32,
     allow_missing_texture: bool,
+    confidence_colors: bool,
 ) -> PyResult<Registration> {
     let started = Instant::now();
     let src = mesh_arg(py, src, "src")?;
@@ -374,7 +381,7 @@ fn register<'py>(
     let tex = texture.then_some(job::TextureOptions { size: texture_size, padding: texture_padding, allow_missing: allow_missing_texture });
     let threads = rayon::current_num_threads();
     let done = py.detach(|| -> fr_core::Result<(JobResult, Vec<u8>)> {
-        let (inputs, files) = job_inputs(&src, &tgt, &slm, tlm.as_ref(), params, tex)?;
+        let (inputs, files) = job_inputs(&src, &tgt, &slm, tlm.as_ref(), params, tex, confidence_colors)?;
         let read_seconds = started.elapsed().as_secs_f64();
         let result = fr_core::job::run(&inputs, None)?;
         let report = report_bytes(&result, &files, threads, read_seconds, started)?;
@@ -394,6 +401,7 @@ fn job_inputs(
     tlm: Option<&LandmarkArg>,
     params: RegisterParams,
     texture: Option<job::TextureOptions>,
+    confidence_colors: bool,
 ) -> fr_core::Result<(JobInputs, job::RegisterFiles)> {
     let path = |m: &MeshArg| if let MeshArg::File(p) = m { Some(p.clone()) } else { None };
     let lpath = |l: &LandmarkArg| if let LandmarkArg::File(p) = l { Some(p.clone()) } else { None };
@@ -408,6 +416,7 @@ fn job_inputs(
         texture,
         prior: true,
         prior_cache: None,
+        confidence_colors,
     };
     let all_files = path(src).is_some() && path(tgt).is_some() && lpath(slm).is_some() && tlm.is_none_or(|l| lpath(l).is_some());
     if all_files {
@@ -437,7 +446,7 @@ fn job_inputs(
         Some(t) => Some(texture_input(&source, source_tex, &target, target_tex, &files.tgt, t)?),
     };
     let (basis, prior) = job::choose_basis(&files, params.mode, &source, &source_landmarks, Default::default())?;
-    let inputs = JobInputs { source, source_landmarks, target, target_landmarks, basis, params, names, texture, prior };
+    let inputs = JobInputs { source, source_landmarks, target, target_landmarks, basis, params, names, texture, prior, confidence_colors };
     Ok((inputs, files))
 }
 

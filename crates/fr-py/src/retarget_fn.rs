@@ -50,7 +50,7 @@ impl Retargeted {
         py.detach(|| -> fr_core::Result<()> {
             let texture_png = io::read_texture_png(self.fitted.texture.as_ref(), &io::Limits::default())?;
             let morph_targets = self.names.iter().cloned().zip(self.fields.iter().cloned()).collect();
-            let options = GlbOptions { texture_png, morph_targets, animation: self.animation.clone(), name: Some("retargeted".into()) };
+            let options = GlbOptions { texture_png, morph_targets, animation: self.animation.clone(), name: Some("retargeted".into()), ..Default::default() };
             io::write_glb(&path, &self.fitted, &options)
         })
         .map_err(|e| raise(py, &e))

@@ -52,7 +52,7 @@ impl Textured {
     fn save(&self, py: Python<'_>, dir: PathBuf) -> PyResult<()> {
         py.detach(|| -> fr_core::Result<()> {
             std::fs::create_dir_all(&dir).map_err(|e| fr_core::Error::io(&dir, e))?;
-            output::write_fitted(&dir, &self.fitted, self.images.as_ref().map(|(texture, coverage)| output::TextureImages { texture, coverage }))?;
+            output::write_fitted(&dir, &self.fitted, self.images.as_ref().map(|(texture, coverage)| output::TextureImages { texture, coverage }), None)?;
             output::write_report(&dir, &serde_json::json!({ "texture": &self.section }))
         })
         .map_err(|e| raise(py, &e))

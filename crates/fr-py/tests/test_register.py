@@ -11,7 +11,7 @@ import pytest
 import fr
 from conftest import ASSETS, SRC, SRC_LM, TGT, run_fr, stable
 
-FILES = ["registered.obj", "registered.glb", "landmarks_target.json"]
+FILES = ["registered.obj", "registered.glb", "landmarks_target.json", "quality.json"]
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +37,10 @@ def test_register_is_bit_identical_to_the_cli(reg, tmp_path):
     assert reg.report["surface_error"] == reg.report["registration"]["surface_error"]
     assert 0 < reg.report["surface_error"]["mean"] < 0.01
     assert set(reg.landmarks) == {l["name"] for l in json.loads(SRC_LM.read_text())["landmarks"]}
+    # quality.json: as saved, one provenance and confidence per source vertex, the report's summary.
+    assert reg.quality == json.loads((tmp_path / "py" / "quality.json").read_text())
+    assert len(reg.quality["vertices"]["provenance"]) == len(reg.vertices) == len(reg.quality["vertices"]["confidence"])
+    assert reg.quality["summary"] == reg.report["summary"]
 
 
 def test_the_readme_one_liner_works():

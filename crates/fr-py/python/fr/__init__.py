@@ -64,11 +64,15 @@ class Registration:
         report: the dict ``report.json`` holds (:class:`Report`).
         texture: the synthesized texture, uint8 (H, W, 4), or None without ``texture=True``.
         mesh: the fitted model as an :class:`Mesh` (faces, UVs, texture).
+        quality: the dict ``quality.json`` holds: ``vertices.provenance`` ("fitted", "filled"
+            or "rejected" per source vertex), ``vertices.confidence`` (in [0, 1]),
+            ``summary`` (the headline, also ``report["summary"]``), ``regions``.
     """
 
     def __init__(self, native: Any):
         self._native = native
         self.report = Report(json.loads(native.report_json))
+        self.quality = json.loads(native.quality_json)
         lms = json.loads(native.landmarks_json)["landmarks"]
         self.landmarks = {l["name"]: l["position"] for l in lms}
 
@@ -90,7 +94,7 @@ class Registration:
 
     def save(self, dir: PathLike) -> None:
         """Writes exactly the folder ``fr register --out DIR`` writes (registered.obj,
-        registered.glb, landmarks_target.json, report.json; with the texture also
+        registered.glb, landmarks_target.json, quality.json, report.json; with the texture also
         registered.mtl, texture.png, texture_coverage.png). Each file is written atomically."""
         self._native.save(os.fspath(dir))
 
@@ -107,6 +111,7 @@ def register(
     texture_size: int = 2048,
     texture_padding: int = 16,
     allow_missing_texture: bool = False,
+    confidence_colors: bool = False,
 ) -> Registration:
     """Fits the source face ``src`` onto the scan ``tgt`` (``fr register``).
 
@@ -123,6 +128,8 @@ def register(
         texture: also transfer the scan's texture into the source's UV layout.
         texture_size, texture_padding, allow_missing_texture: as ``--texture-size``,
             ``--texture-padding``, ``--allow-missing-texture``.
+        confidence_colors: as ``--confidence-colors``: the saved ``registered.glb`` also gets
+            ``COLOR_0``, the confidence's colour.
 
     Returns:
         A :class:`Registration`; with file inputs its outputs are bit-identical to the CLI's.
@@ -144,6 +151,7 @@ def register(
         texture_size,
         texture_padding,
         allow_missing_texture,
+        confidence_colors,
     )
     return Registration(native)
 
