@@ -59,6 +59,45 @@ pub struct ViewerApp {
     pub register_job: Option<RegisterJob>,
     /// Files were assigned: unfold the "New registration" panel next frame.
     reveal_new_reg: bool,
+    /// The in-window file picker, open for one field.
+    pub picker: Option<(Pick, egui_file::FileDialog)>,
+    /// The fitted vertex under the pointer (for the confidence / provenance read-out).
+    pub hovered_vertex: Option<usize>,
+}
+
+/// Which field the file picker fills.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pick {
+    /// The registration folder to open (opened when picked).
+    OpenFolder,
+    /// New registration: the source mesh.
+    Source,
+    /// New registration: the target scan.
+    Target,
+    /// New registration: the source landmarks.
+    SourceLandmarks,
+    /// New registration: the target landmarks.
+    TargetLandmarks,
+    /// New registration: the output folder.
+    OutFolder,
+}
+
+impl Pick {
+    fn folder(self) -> bool {
+        matches!(self, Pick::OpenFolder | Pick::OutFolder)
+    }
+
+    /// The picker window's title.
+    fn title(self) -> &'static str {
+        match self {
+            Pick::OpenFolder => "Open a registration folder",
+            Pick::Source => "Source mesh",
+            Pick::Target => "Target scan",
+            Pick::SourceLandmarks => "Source landmarks",
+            Pick::TargetLandmarks => "Target landmarks",
+            Pick::OutFolder => "Output folder",
+        }
+    }
 }
 
 /// Pixels within which a click grabs a landmark marker.
@@ -89,6 +128,8 @@ impl ViewerApp {
             new_reg: NewRegistration::default(),
             register_job: None,
             reveal_new_reg: false,
+            picker: None,
+            hovered_vertex: None,
             first_frame_clock: std::env::var_os("FR_VIEWER_TIME_TO_FIRST_FRAME").map(|_| crate::process_start()),
         };
         if let Some(d) = dir {
@@ -123,6 +164,10 @@ impl ViewerApp {
         ui.horizontal(|ui| {
             let l = ui.label("Folder:");
             ui.text_edit_singleline(&mut self.open_text).labelled_by(l.id);
+            if ui.button("Browse…").on_hover_text("Pick a registration folder").clicked() {
+                let start = PathBuf::from(self.open_text.trim());
+                self.open_picker(Pick::OpenFolder, &start);
+            }
         });
         if ui.button("Open").clicked() {
             let p = PathBuf::from(self.open_text.trim());
@@ -151,12 +196,31 @@ impl ViewerApp {
                 ui.add(egui::Slider::new(&mut lv.opacity, 0.0..=1.0).text("opacity"));
             });
         }
-        ui.horizontal(|ui| {
+        ui.horizontal_wrapped(|ui| {
             ui.label("Shading:");
             for m in Shading::ALL {
                 ui.radio_value(&mut scene.view.shading, m, m.label());
             }
         });
+        if matches!(scene.view.shading, Shading::Confidence | Shading::Provenance) {
+            match &scene.quality {
+                None => {
+                    ui.weak("No quality.json in this registration (made by an older fr register).");
+                }
+                Some(q) => {
+                    let [f, fi, r] = q.counts();
+                    let n = q.provenance.len().max(1) as f64;
+                    ui.label(format!(
+                        "Fitted {:.1} %, filled {:.1} %, rejected {:.1} %; mean confidence {:.2}",
+                        100.0 * f as f64 / n,
+                        100.0 * fi as f64 / n,
+                        100.0 * r as f64 / n,
+                        q.confidence.iter().sum::<f64>() / n
+                    ));
+                    ui.weak("Hover the fitted face for a vertex's values.");
+                }
+            }
+        }
         if scene.view.shading == Shading::Textured && scene.textures.iter().all(Option::is_none) {
             ui.weak("No textures in this registration (run fr register --texture).");
         }
@@ -285,6 +349,9 @@ impl ViewerApp {
             ui.label(format!("Selected: {} at [{:.4}, {:.4}, {:.4}]", l.name, l.position[0], l.position[1], l.position[2]));
         }
         ui.separator();
+        if let Some(q) = &scene.quality {
+            quality_summary(ui, &q.summary);
+        }
         let f = &scene.figures;
         ui.strong("Report");
         ui.label(format!("Mode {}, alignment {}", f.mode, f.alignment));
@@ -393,6 +460,7 @@ impl ViewerApp {
             }
         }
         self.print_layout(rect, ui.ctx().pixels_per_point());
+        self.quality_hover(&response, rect);
         let Some(scene) = self.scene.as_ref() else { return };
         let Some(gfx) = self.gfx.as_mut() else {
             ui.painter().text(
@@ -433,6 +501,13 @@ impl ViewerApp {
                 egui::FontId::proportional(14.0),
                 Color32::from_rgb(255, 90, 80),
             );
+        }
+        // The hovered vertex's confidence and provenance.
+        if let (Some(v), Some(q), Some(p)) = (self.hovered_vertex, scene.quality.as_ref(), response.hover_pos())
+            && let (Some(prov), Some(conf)) = (q.provenance.get(v), q.confidence.get(v))
+        {
+            let text = format!("vertex {v}: {}, confidence {conf:.2}", prov.name());
+            ui.painter().text(p + egui::vec2(14.0, 14.0), egui::Align2::LEFT_TOP, text, egui::FontId::proportional(14.0), Color32::WHITE);
         }
         // Landmark name on hover.
         if scene.view.landmarks
@@ -592,24 +667,35 @@ impl ViewerApp {
             ui.weak("Drop source mesh + target scan + landmark files on the window, or type the paths.");
             let nr = &mut self.new_reg;
             let mut target_changed = false;
-            egui::Grid::new("new_registration").num_columns(2).show(ui, |ui| {
-                for (label, field) in [
-                    ("Source mesh:", &mut nr.source),
-                    ("Target scan:", &mut nr.target),
-                    ("Source landmarks:", &mut nr.source_landmarks),
-                    ("Target landmarks (optional):", &mut nr.target_landmarks),
+            let mut browse: Option<(Pick, PathBuf)> = None;
+            egui::Grid::new("new_registration").num_columns(3).show(ui, |ui| {
+                for (label, field, pick) in [
+                    ("Source mesh:", &mut nr.source, Pick::Source),
+                    ("Target scan:", &mut nr.target, Pick::Target),
+                    ("Source landmarks:", &mut nr.source_landmarks, Pick::SourceLandmarks),
+                    ("Target landmarks (optional):", &mut nr.target_landmarks, Pick::TargetLandmarks),
                 ] {
                     let l = ui.label(label);
                     let r = ui.text_edit_singleline(field).labelled_by(l.id);
                     target_changed |= label == "Target scan:" && r.changed();
+                    if ui.button("Browse…").on_hover_text(format!("Pick the {}", label.trim_end_matches(':').to_lowercase())).clicked() {
+                        browse = Some((pick, PathBuf::from(field.trim())));
+                    }
                     ui.end_row();
                 }
                 let l = ui.label("Output folder:");
                 if ui.text_edit_singleline(&mut nr.out).labelled_by(l.id).changed() {
                     nr.out_edited = true;
                 }
+                if ui.button("Browse…").on_hover_text("Pick the output folder").clicked() {
+                    browse = Some((Pick::OutFolder, PathBuf::from(nr.out.trim())));
+                }
                 ui.end_row();
             });
+            if let Some((pick, start)) = browse {
+                self.open_picker(pick, &start);
+            }
+            let nr = &mut self.new_reg;
             if target_changed {
                 nr.refresh_out();
             }
@@ -671,9 +757,83 @@ impl ViewerApp {
         });
     }
 
-    /// Heatmap legend: the colour ramp from 0 to the range, in target units and % of D.
+    /// With the confidence or provenance shading: the fitted vertex under the pointer
+    /// ([`ViewerApp::hovered_vertex`], whose values the view shows beside the pointer).
+    fn quality_hover(&mut self, response: &egui::Response, rect: Rect) {
+        self.hovered_vertex = None;
+        let (w, h) = (rect.width().max(1.0), rect.height().max(1.0));
+        let Some(scene) = self.scene.as_mut() else { return };
+        if !matches!(scene.view.shading, Shading::Confidence | Shading::Provenance) || !scene.view.layer(Layer::Fitted).visible || scene.quality.is_none() {
+            return;
+        }
+        let Some(p) = response.hover_pos() else { return };
+        let local = p - rect.min;
+        let (o, d) = self.camera.ray(local.x, local.y, w, h);
+        self.hovered_vertex = scene.fitted_vertex_at(o, d);
+    }
+
+    /// Opens the in-window file picker for `what`, starting at `start` (or its folder).
+    pub fn open_picker(&mut self, what: Pick, start: &Path) {
+        let dir = if start.is_dir() { Some(start.to_path_buf()) } else { start.parent().filter(|p| p.is_dir()).map(Path::to_path_buf) };
+        let dialog = if what.folder() { egui_file::FileDialog::select_folder() } else { egui_file::FileDialog::open_file() };
+        let mut dialog = dialog.open_button_text("Choose".into()).title(what.title());
+        if let Some(d) = dir {
+            dialog = dialog.initial_path(d);
+        }
+        dialog.open();
+        self.picker = Some((what, dialog));
+    }
+
+    /// Shows the file picker while it is open and applies what was picked.
+    fn picker_frame(&mut self, ctx: &egui::Context) {
+        let Some((what, dialog)) = self.picker.as_mut() else { return };
+        dialog.show(ctx);
+        let what = *what;
+        match dialog.state() {
+            egui_file::State::Open => return,
+            egui_file::State::Selected => {
+                if let Some(p) = dialog.path().map(Path::to_path_buf) {
+                    self.picked(what, p);
+                }
+            }
+            _ => {}
+        }
+        self.picker = None;
+    }
+
+    /// Puts a picked path into its field (opening a picked registration folder).
+    pub fn picked(&mut self, what: Pick, p: PathBuf) {
+        let text = p.display().to_string();
+        let nr = &mut self.new_reg;
+        match what {
+            Pick::OpenFolder => self.open(&p),
+            Pick::Source => nr.source = text,
+            Pick::Target => {
+                nr.target = text;
+                nr.refresh_out();
+            }
+            Pick::SourceLandmarks => nr.source_landmarks = text,
+            Pick::TargetLandmarks => nr.target_landmarks = text,
+            Pick::OutFolder => {
+                nr.out = text;
+                nr.out_edited = true;
+            }
+        }
+    }
+
+    /// Legend of the fitted layer's colouring: the heatmap's, the confidence's or the provenance's.
     fn legend(&self, ui: &egui::Ui, rect: Rect) {
         let Some(s) = &self.scene else { return };
+        match s.view.shading {
+            Shading::Confidence if s.quality.is_some() => return confidence_legend(ui, rect),
+            Shading::Provenance => {
+                if let Some(q) = &s.quality {
+                    provenance_legend(ui, rect, q);
+                }
+                return;
+            }
+            _ => {}
+        }
         let Some(range) = s.heat_range_abs().filter(|_| s.view.shading == Shading::Heatmap && s.heatmap.is_some()) else { return };
         let d = s.target_diagonal();
         let painter = ui.painter();
@@ -768,9 +928,77 @@ impl eframe::App for ViewerApp {
                 Color32::WHITE,
             );
         }
+        self.picker_frame(&ui.ctx().clone());
         self.close_prompt(ui);
         let drawn = self.scene.is_some() && self.gfx.as_ref().is_some_and(|g| g.texture.is_some());
         let _ = presented;
         self.report_first_frame(ui, drawn);
+    }
+}
+
+/// The registration's headline (quality.json's `summary`): the surface error before the final
+/// projection, the provenance shares, the worst landmark, the warnings.
+fn quality_summary(ui: &mut egui::Ui, s: &serde_json::Value) {
+    ui.strong("Quality");
+    let pct = |v: &serde_json::Value| v.as_f64().map_or("?".to_string(), |x| format!("{:.4} %", 100.0 * x));
+    ui.label(format!(
+        "Surface error before the final projection: median {} of D, p95 {}",
+        pct(&s["surface_error_before_projection"]["median"]),
+        pct(&s["surface_error_before_projection"]["p95"])
+    ));
+    ui.label(format!("After the final projection: median {} of D", pct(&s["surface_error_after_projection"]["median"])));
+    let share = |k: &str| s[k].as_f64().map_or("?".to_string(), |x| format!("{:.1} %", 100.0 * x));
+    ui.label(format!("Fitted {} / filled {} / rejected {}", share("fitted_share"), share("filled_share"), share("rejected_share")));
+    if let (Some(n), Some(c)) = (s["worst_landmark"]["name"].as_str(), s["worst_landmark"]["confidence"].as_f64()) {
+        ui.label(format!("Worst landmark: {n} (confidence {c:.2})"));
+    }
+    for w in s["warnings"].as_array().into_iter().flatten().filter_map(|w| w.as_str()) {
+        ui.colored_label(Color32::from_rgb(240, 190, 60), format!("Warning: {w}"));
+    }
+    ui.separator();
+}
+
+/// A dark box at the view's lower left for a legend of `size` (points); returns its content origin.
+fn legend_box(ui: &egui::Ui, rect: Rect, size: egui::Vec2) -> egui::Pos2 {
+    let origin = rect.left_bottom() + egui::vec2(16.0, -16.0 - size.y);
+    ui.painter().rect_filled(Rect::from_min_size(origin - egui::vec2(8.0, 8.0), size + egui::vec2(16.0, 16.0)), 4.0, Color32::from_black_alpha(170));
+    origin
+}
+
+/// Confidence legend: the ramp from 0 to 1.
+fn confidence_legend(ui: &egui::Ui, rect: Rect) {
+    let (w, h) = (260.0, 14.0);
+    let origin = legend_box(ui, rect, egui::vec2(w, h + 36.0));
+    let painter = ui.painter();
+    let font = egui::FontId::proportional(12.0);
+    painter.text(origin, egui::Align2::LEFT_TOP, "confidence of the fit", font.clone(), Color32::WHITE);
+    let bar = origin + egui::vec2(0.0, 18.0);
+    let n = 48;
+    for k in 0..n {
+        let c = crate::quality::confidence_color((k as f64 + 0.5) / n as f64);
+        let x0 = bar.x + w * k as f32 / n as f32;
+        painter.rect_filled(
+            Rect::from_min_max(pos2(x0, bar.y), pos2(x0 + w / n as f32 + 0.5, bar.y + h)),
+            0.0,
+            Color32::from(egui::Rgba::from_rgb(c[0], c[1], c[2])),
+        );
+    }
+    for (f, label, align) in [(0.0, "0", egui::Align2::LEFT_TOP), (0.5, "0.5", egui::Align2::CENTER_TOP), (1.0, "1", egui::Align2::RIGHT_TOP)] {
+        painter.text(pos2(bar.x + w * f, bar.y + h + 2.0), align, label, font.clone(), Color32::WHITE);
+    }
+}
+
+/// Provenance legend: one swatch per kind with its share.
+fn provenance_legend(ui: &egui::Ui, rect: Rect, q: &crate::quality::VertexQuality) {
+    let counts = q.counts();
+    let n = q.provenance.len().max(1) as f64;
+    let origin = legend_box(ui, rect, egui::vec2(250.0, 3.0 * 18.0));
+    let painter = ui.painter();
+    for (k, p) in fr_core::quality::Provenance::ALL.into_iter().enumerate() {
+        let y = origin.y + 18.0 * k as f32;
+        let c = crate::quality::provenance_color(p);
+        painter.rect_filled(Rect::from_min_size(pos2(origin.x, y + 2.0), egui::vec2(12.0, 12.0)), 2.0, Color32::from(egui::Rgba::from_rgb(c[0], c[1], c[2])));
+        let text = format!("{} {:.1} %", crate::quality::provenance_label(p), 100.0 * counts[k] as f64 / n);
+        painter.text(pos2(origin.x + 18.0, y), egui::Align2::LEFT_TOP, text, egui::FontId::proportional(12.0), Color32::WHITE);
     }
 }

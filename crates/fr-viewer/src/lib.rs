@@ -4,6 +4,7 @@
 //! - [`camera`]: orbit camera, frame-all / front / side, picking rays;
 //! - [`render`]: offscreen wgpu renderer (usable headless);
 //! - [`heatmap`]: distance of the fitted mesh to the scan and its colour map;
+//! - [`quality`]: the registration's per-vertex provenance and confidence (`quality.json`);
 //! - [`animation`]: playback of a retargeted animation GLB;
 //! - [`new_registration`]: a new registration from loose source / target / landmark files;
 //! - [`app`]: the eframe app (side panel + 3-D view).
@@ -15,6 +16,7 @@ pub mod app;
 pub mod camera;
 pub mod heatmap;
 pub mod new_registration;
+pub mod quality;
 pub mod render;
 pub mod scene;
 

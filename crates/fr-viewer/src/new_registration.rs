@@ -1,8 +1,8 @@
 //! A new registration from loose files: source mesh, target scan, source landmarks and optional
 //! target landmarks (dropped on the window or typed into the "New registration" panel), run in a
 //! worker thread exactly as `fr register --src … --tgt … --src-landmarks … [--tgt-landmarks …]
-//! --out DIR` does (fr-core's `pipeline::register`, default `RegisterParams`), with the same
-//! outputs in the output folder; the app then opens that folder as a registration.
+//! --out DIR` does (fr-core's `io::job`, default `RegisterParams`), with the same outputs in
+//! the output folder; the app then opens that folder as a registration.
 //!
 //! Roles come from the files: a mesh extension (`.obj`, `.ply`, `.glb`, `.gltf`) is a mesh, a
 //! `.json` whose entries have `vertex` ids is the source landmarks, one with `position`s the
@@ -17,12 +17,13 @@ use std::sync::mpsc::{Receiver, TryRecvError};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use fr_core::pipeline::{InputNames, RegisterInput, RegisterParams};
-use serde_json::json;
+use fr_core::io::job::{self, RegisterFiles};
+use fr_core::io::output::{self, RunInfo};
+use fr_core::pipeline::Mode;
 
 /// Files `fr register` writes into its `--out` folder (report.json last: a folder is only a
-/// registration once the report is there).
-pub const OUTPUTS: [&str; 4] = ["registered.obj", "registered.glb", "landmarks_target.json", "report.json"];
+/// registration once the report is there): `fr_core::io::output`'s.
+pub const OUTPUTS: [&str; 5] = output::REGISTER_OUTPUTS;
 
 /// The "New registration" panel's fields (paths as typed; empty: not chosen).
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -278,61 +279,33 @@ pub struct Request {
     pub out: PathBuf,
 }
 
-fn abs(p: &Path) -> String {
-    std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf()).display().to_string()
-}
-
-/// Reads the inputs, registers (default parameters, `progress` gets the stages) and writes the
-/// outputs, each atomically, report.json last. Returns the output folder.
+/// Reads the inputs, registers and writes the output folder exactly as `fr register` does
+/// (`fr_core::io::job`: default parameters, the built-in face prior, the same files: the fitted
+/// model, `landmarks_target.json`, `quality.json`, `report.json` last); `progress` gets the
+/// stages. Returns the output folder.
 pub fn run(r: &Request, progress: fr_core::Progress) -> Result<PathBuf, String> {
     let started = Instant::now();
     let e = |e: fr_core::Error| e.to_string();
-    let limits = fr_core::io::Limits::default();
-    let source = fr_core::io::read_mesh(&r.source, &limits).map_err(e)?;
-    let source_landmarks = fr_core::io::read_source_landmarks(&r.source_landmarks).map_err(e)?;
-    let target = fr_core::io::read_mesh(&r.target, &limits).map_err(e)?;
-    let target_landmarks = r.target_landmarks.as_ref().map(fr_core::io::read_target_landmarks).transpose().map_err(e)?;
-    let read_seconds = started.elapsed().as_secs_f64();
-    let names = InputNames {
-        source: abs(&r.source),
-        source_landmarks: abs(&r.source_landmarks),
-        target: abs(&r.target),
-        target_landmarks: r.target_landmarks.as_deref().map(abs),
+    let abs = |p: &Path| std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf());
+    let files = RegisterFiles {
+        src: abs(&r.source),
+        tgt: abs(&r.target),
+        src_landmarks: abs(&r.source_landmarks),
+        tgt_landmarks: r.target_landmarks.as_deref().map(abs),
+        src_basis: Vec::new(),
+        config: None,
+        mode: Mode::Refined,
+        texture: None,
+        prior: true,
+        prior_cache: None,
+        confidence_colors: false,
     };
-    let input = RegisterInput { source: &source, source_landmarks: &source_landmarks, target: &target, target_landmarks: target_landmarks.as_deref(), names };
-    let t_reg = Instant::now();
-    let params = RegisterParams::default();
-    let basis = fr_core::io::job::default_basis(params.mode, &source, &source_landmarks).map_err(e)?;
-    let reg = fr_core::pipeline::register_with_basis(&input, (!basis.is_empty()).then_some(&basis), &params, Some(progress)).map_err(e)?;
-    let register_seconds = t_reg.elapsed().as_secs_f64();
-    let t_write = Instant::now();
-    std::fs::create_dir_all(&r.out).map_err(|err| format!("cannot create the output folder {}: {err}", r.out.display()))?;
-    let out = |n: &str| r.out.join(n);
-    fr_core::io::write_obj(out("registered.obj"), &reg.fitted, None).map_err(e)?;
-    fr_core::io::write_glb(out("registered.glb"), &reg.fitted, &fr_core::io::GlbOptions::default()).map_err(e)?;
-    fr_core::io::write_target_landmarks(out("landmarks_target.json"), &reg.target_landmarks).map_err(e)?;
-    let write_seconds = t_write.elapsed().as_secs_f64();
-    // The CLI's report layout (the fields the viewer's loader and other tools read).
-    let report = json!({
-        "tool": "fr-viewer",
-        "version": fr_core::VERSION,
-        "command": "register",
-        "inputs": {
-            "src": input.names.source,
-            "tgt": input.names.target,
-            "src_landmarks": input.names.source_landmarks,
-            "tgt_landmarks": input.names.target_landmarks,
-            "src_basis": [],
-        },
-        "outputs": OUTPUTS,
-        "total_seconds": started.elapsed().as_secs_f64(),
-        "read_seconds": read_seconds,
-        "register_seconds": register_seconds,
-        "write_seconds": write_seconds,
-        "registration": reg.report,
-        "texture": null,
-    });
-    fr_core::io::write_json(out("report.json"), &report).map_err(e)?;
+    let inputs = job::read_job_inputs(&files, Some(&r.out)).map_err(e)?;
+    let read_seconds = started.elapsed().as_secs_f64();
+    let result = fr_core::job::run(&inputs, Some(progress)).map_err(e)?;
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let run = RunInfo::new("register", files.arguments(), threads);
+    job::write_job_folder(&r.out, &result, &run, &files.report_inputs(), read_seconds, started, None).map_err(e)?;
     Ok(r.out.clone())
 }
 

@@ -117,10 +117,10 @@ struct VOut { @builtin(position) clip: vec4<f32>, @location(0) normal: vec3<f32>
 }
 "#;
 
-/// Pull towards the eye per layer, as a fraction of the framed scene's diagonal: the fitted mesh
-/// lies *on* the scan after refinement, so it is drawn 0.1 % of the diagonal nearer the camera
-/// to win the depth test where the two coincide instead of z-fighting (where the scan still
-/// shows through, the fit lies more than that behind it).
+/// Least pull towards the eye per layer, as a fraction of the framed scene's diagonal: the
+/// fitted mesh lies *on* the scan after refinement, so it is drawn at least 0.1 % of the
+/// diagonal nearer the camera to win the depth test where the two coincide instead of
+/// z-fighting.
 fn layer_pull(layer: Layer) -> f32 {
     match layer {
         Layer::Fitted => 1e-3,
@@ -128,11 +128,30 @@ fn layer_pull(layer: Layer) -> f32 {
     }
 }
 
+/// The fitted layer's pull is also at least this many times the scene's measured gap between
+/// the scan and the fitted surface ([`Scene::layer_gap_abs`], how far the scan's noise pokes
+/// out of the fit where they coincide): a fit that lies on the scan's smooth
+/// underlying surface, under a noisy scan, or whose chords cut under a curved scan, is drawn
+/// whole instead of speckled by the scan's bumps. Where the scan still shows through, the fit
+/// lies farther behind it than the scan's own noise.
+const GAP_PULL: f32 = 1.5;
+
+/// Most pull of the fitted layer, as a fraction of the framed scene's diagonal: a fit that lies
+/// farther behind the scan than that (a misfit, not noise) lets the scan show.
+const MAX_PULL: f32 = 5e-3;
+
+/// Pull of a layer in world units for a framed diagonal `diag`.
+fn pull_abs(scene: &Scene, layer: Layer, diag: f32) -> f32 {
+    let least = layer_pull(layer) * diag;
+    if layer == Layer::Fitted { least.max((GAP_PULL * scene.layer_gap_abs as f32).min(MAX_PULL * diag)) } else { least }
+}
+
 /// Pull of the wireframe overlay, same units.
 const WIRE_PULL: f32 = 2e-3;
 
-/// Heatmap colouring of an upload: (heatmap geometry version, range bits).
-type HeatKey = (u64, u64);
+/// Colouring of the fitted mesh in an upload: (shading, heatmap geometry version or quality
+/// length, range bits).
+type HeatKey = (Shading, u64, u64);
 
 /// (geometry version, landmark positions, selection, camera origin, heatmap colouring) of an upload.
 type UploadKey = (u64, Vec<[f64; 3]>, Option<usize>, DVec3, Option<HeatKey>);
@@ -230,6 +249,32 @@ pub struct SceneRenderer {
     size: (u32, u32),
     /// Layers too large for the device's buffers (not drawn).
     pub too_large: Vec<Layer>,
+}
+
+/// The fitted mesh's per-vertex colours for the shading: the heatmap when shown and computed
+/// (keyed by its geometry version and range), the confidence or provenance when the registration
+/// has them (keyed by the quality's identity: its confidences' bits hashed).
+fn fitted_colors(scene: &Scene) -> Option<(HeatKey, Vec<[f32; 4]>)> {
+    let n = scene.fitted.positions.len();
+    let rgba = |c: [f32; 3]| [c[0], c[1], c[2], 1.0];
+    match scene.view.shading {
+        Shading::Heatmap => {
+            let h = scene.heatmap.as_ref().filter(|h| h.distances.len() == n)?;
+            let range = scene.heat_range_abs()?;
+            Some(((Shading::Heatmap, h.geometry_version, range.to_bits()), crate::heatmap::colors(&h.distances, range)))
+        }
+        Shading::Confidence | Shading::Provenance => {
+            let q = scene.quality.as_ref().filter(|q| q.confidence.len() == n)?;
+            let id = q.confidence.iter().fold(0u64, |h, c| h.rotate_left(5) ^ c.to_bits());
+            let colors = if scene.view.shading == Shading::Confidence {
+                q.confidence.iter().map(|&c| rgba(crate::quality::confidence_color(c))).collect()
+            } else {
+                q.provenance.iter().map(|&p| rgba(crate::quality::provenance_color(p))).collect()
+            };
+            Some(((scene.view.shading, id, 0), colors))
+        }
+        _ => None,
+    }
 }
 
 fn mesh_edges(triangles: &[[u32; 3]]) -> Vec<u32> {
@@ -394,7 +439,7 @@ impl SceneRenderer {
     /// landmarks or the selection did.
     pub fn sync(&mut self, device: &wgpu::Device, queue: &wgpu::Queue, scene: &Scene, camera: &Camera) {
         let lms: Vec<[f64; 3]> = scene.target_landmarks.iter().map(|l| l.position).collect();
-        let heat = self.heat_colors(scene);
+        let heat = fitted_colors(scene);
         let heat_key = heat.as_ref().map(|(k, _)| *k);
         let key = (scene.geometry_version, lms, scene.selected, camera.origin, heat_key);
         let new_scene = self.textures_of != Some(scene.id);
@@ -454,17 +499,6 @@ impl SceneRenderer {
         }
         self.markers = if v.is_empty() { None } else { upload(device, &v, &idx, &[]) };
         self.uploaded = Some(key);
-    }
-
-    /// The fitted mesh's heatmap colours when the heatmap is shown and computed, keyed by
-    /// (heatmap geometry version, range bits).
-    fn heat_colors(&self, scene: &Scene) -> Option<(HeatKey, Vec<[f32; 4]>)> {
-        if scene.view.shading != Shading::Heatmap {
-            return None;
-        }
-        let h = scene.heatmap.as_ref().filter(|h| h.distances.len() == scene.fitted.positions.len())?;
-        let range = scene.heat_range_abs()?;
-        Some(((h.geometry_version, range.to_bits()), crate::heatmap::colors(&h.distances, range)))
     }
 
     fn ensure_target(&mut self, device: &wgpu::Device, w: u32, h: u32) {
@@ -539,14 +573,14 @@ impl SceneRenderer {
             color,
             light: light.extend(0.0).to_array(),
             eye: eye.extend(1.0).to_array(),
-            params: [pull * diag, if shaded { 1.0 } else { 0.0 }, if textured { 1.0 } else { 0.0 }, 0.0],
+            params: [pull, if shaded { 1.0 } else { 0.0 }, if textured { 1.0 } else { 0.0 }, 0.0],
         };
         // Base colour of a layer's surface and whether it samples its texture.
         let heat_shown = self.uploaded.as_ref().is_some_and(|u| u.4.is_some());
         let surface = |l: Layer| -> ([f32; 3], bool) {
             match scene.view.shading {
                 Shading::Textured if self.textures.contains_key(&l) => ([1.0; 3], true),
-                Shading::Heatmap if l == Layer::Fitted && heat_shown => ([1.0; 3], false),
+                Shading::Heatmap | Shading::Confidence | Shading::Provenance if l == Layer::Fitted && heat_shown => ([1.0; 3], false),
                 _ => (l.color(), false),
             }
         };
@@ -567,23 +601,24 @@ impl SceneRenderer {
             let lv = scene.view.layer(l);
             if lv.opacity >= 1.0 {
                 let (c, t) = surface(l);
-                draws.push((What::Layer(l), Pipe::Opaque, uni([c[0], c[1], c[2], 1.0], layer_pull(l), true, t)));
+                draws.push((What::Layer(l), Pipe::Opaque, uni([c[0], c[1], c[2], 1.0], pull_abs(scene, l, diag), true, t)));
             }
         }
         if scene.view.landmarks && self.markers.is_some() {
-            draws.push((What::Markers, Pipe::Opaque, uni([1.0; 4], 0.0, true, false)));
+            // Pulled as the fitted layer is, so the markers on the scan are not hidden by it.
+            draws.push((What::Markers, Pipe::Opaque, uni([1.0; 4], pull_abs(scene, Layer::Fitted, diag), true, false)));
         }
         if scene.view.wireframe {
             for &l in &visible {
                 let a = scene.view.layer(l).opacity.clamp(0.0, 1.0);
-                draws.push((What::Layer(l), Pipe::Lines, uni([0.05, 0.05, 0.06, 0.6 * a], WIRE_PULL + layer_pull(l), false, false)));
+                draws.push((What::Layer(l), Pipe::Lines, uni([0.05, 0.05, 0.06, 0.6 * a], WIRE_PULL * diag + pull_abs(scene, l, diag), false, false)));
             }
         }
         for &l in &visible {
             let lv = scene.view.layer(l);
             if lv.opacity < 1.0 {
                 let (c, t) = surface(l);
-                draws.push((What::Layer(l), Pipe::Translucent, uni([c[0], c[1], c[2], lv.opacity], layer_pull(l), true, t)));
+                draws.push((What::Layer(l), Pipe::Translucent, uni([c[0], c[1], c[2], lv.opacity], pull_abs(scene, l, diag), true, t)));
             }
         }
         for (i, d) in draws.iter().enumerate() {

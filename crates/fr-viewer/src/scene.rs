@@ -20,6 +20,7 @@ use serde_json::Value;
 
 use crate::animation::Animation;
 use crate::heatmap::Heatmap;
+use crate::quality::VertexQuality;
 
 /// The three meshes of a registration.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -84,11 +85,16 @@ pub enum Shading {
     Textured,
     /// The fitted mesh coloured by its distance to the target surface (see [`crate::heatmap`]).
     Heatmap,
+    /// The fitted mesh coloured by the registration's per-vertex confidence (`quality.json`,
+    /// see [`crate::quality`]).
+    Confidence,
+    /// The fitted mesh coloured by provenance: fitted, filled or rejected (`quality.json`).
+    Provenance,
 }
 
 impl Shading {
     /// All modes, in UI order.
-    pub const ALL: [Shading; 3] = [Shading::Smooth, Shading::Textured, Shading::Heatmap];
+    pub const ALL: [Shading; 5] = [Shading::Smooth, Shading::Textured, Shading::Heatmap, Shading::Confidence, Shading::Provenance];
 
     /// Label in the UI.
     pub fn label(self) -> &'static str {
@@ -96,6 +102,8 @@ impl Shading {
             Shading::Smooth => "Smooth",
             Shading::Textured => "Textured",
             Shading::Heatmap => "Error heatmap",
+            Shading::Confidence => "Confidence",
+            Shading::Provenance => "Provenance",
         }
     }
 }
@@ -382,6 +390,15 @@ pub struct Scene {
     pub offered: Option<OfferedLandmarks>,
     /// Retargeted animation found in the folder.
     pub animation: Option<Animation>,
+    /// Per-vertex provenance and confidence (`quality.json`; recomputed by a refinement re-run),
+    /// `None` for a registration without it.
+    pub quality: Option<VertexQuality>,
+    /// How far the scan pokes out of the fitted layer where they coincide (target units,
+    /// [`crate::quality::layer_gap`]): the renderer's least pull of the fitted layer. Measured
+    /// on loading and after a refinement re-run.
+    pub layer_gap_abs: f64,
+    /// BVH over the fitted layer as displayed, for hovering (built on demand per geometry version).
+    fitted_bvh: Option<(u64, Arc<Bvh>)>,
     /// Animation time shown (s); `None`: the rest pose.
     pub anim_time: Option<f64>,
     /// Fitted positions shown while an animation frame is shown.
@@ -491,6 +508,11 @@ impl Scene {
                 None
             }
         };
+        let quality = fr_core::io::output::read_quality(&files.dir, fitted.positions.len()).unwrap_or_else(|e| {
+            warnings.push(format!("confidence and provenance not shown: {e}"));
+            None
+        });
+        let layer_gap_abs = crate::quality::layer_gap(&fitted, &fitted.positions, &target);
         let mut view = ViewOptions::default();
         if textures.iter().any(Option::is_some) {
             view.shading = Shading::Textured;
@@ -527,6 +549,9 @@ impl Scene {
             animation,
             anim_time: None,
             anim_positions: None,
+            quality,
+            layer_gap_abs,
+            fitted_bvh: None,
         };
         scene.tps_base = scene.landmark_warp()?;
         Ok(scene)
@@ -837,6 +862,9 @@ impl Scene {
             self.refine_outcome = Some(RefineOutcome::Discarded);
             return;
         }
+        // The re-run's own quality (the same computation as `fr register`'s quality.json).
+        self.quality = Some(crate::quality::of_registration(&reg.quality));
+        self.layer_gap_abs = crate::quality::layer_gap(&self.fitted, &reg.fitted.positions, &self.target);
         self.fitted_base = reg.fitted.positions.clone();
         self.fitted.positions = reg.fitted.positions;
         self.tps_base = match self.landmark_warp() {
@@ -851,6 +879,21 @@ impl Scene {
         self.figures = ReportFigures::from_report(&serde_json::json!({"registration": report, "total_seconds": seconds}));
         self.refine_outcome = Some(RefineOutcome::Done { seconds, median_rel: reg.report.surface_error.median });
         self.geometry_changed();
+    }
+
+    /// The fitted vertex under the ray `origin + t·dir` (t ≥ 0) on the fitted layer as displayed:
+    /// the corner nearest the hit of the first triangle hit.
+    pub fn fitted_vertex_at(&mut self, origin: DVec3, dir: DVec3) -> Option<usize> {
+        if self.fitted_bvh.as_ref().is_none_or(|(v, _)| *v != self.geometry_version) {
+            let bvh = Bvh::new(self.display_positions(Layer::Fitted), &self.fitted.triangles);
+            self.fitted_bvh = Some((self.geometry_version, Arc::new(bvh)));
+        }
+        let (_, bvh) = self.fitted_bvh.as_ref()?;
+        let hit = bvh.ray_hit(origin, dir, 0.0, f64::INFINITY)?;
+        let tri = self.fitted.triangles.get(hit.triangle as usize)?;
+        let b = hit.barycentric.to_array();
+        let k = (0..3).max_by(|&i, &j| b[i].total_cmp(&b[j]))?;
+        Some(tri[k] as usize)
     }
 
     /// The heatmap's full-red distance in target units (the view's relative range × D).

@@ -218,3 +218,96 @@ fn the_heatmap_colours_the_fitted_mesh_by_its_distance_to_the_scan() {
     let hotter = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
     assert!(share_like(&hotter, [237, 48, 39]) > red_before + 0.01, "red share {red_before:.3} → {:.3}", share_like(&hotter, [237, 48, 39]));
 }
+
+/// Of the pixels the fitted layer covers when drawn alone (`mask`: not background), the share
+/// whose colour is the scan's grey (red ≈ blue) rather than the fitted layer's orange.
+fn scan_showing_through(img: &image::RgbaImage, alone: &image::RgbaImage) -> f64 {
+    let bg = alone.get_pixel(0, 0).0;
+    let (mut covered, mut grey) = (0usize, 0usize);
+    for (p, a) in img.pixels().zip(alone.pixels()) {
+        if a.0 != bg {
+            covered += 1;
+            if (p[0] as i32 - p[2] as i32).abs() < 24 {
+                grey += 1;
+            }
+        }
+    }
+    grey as f64 / covered.max(1) as f64
+}
+
+#[test]
+fn layers_that_lie_on_each_other_render_cleanly() {
+    let Some(gpu) = gpu_or_skip() else { return };
+    let d = common::fresh_dir("render-coincident");
+    common::write_coincident_registration(&d);
+    let mut scene = Scene::load(&d).unwrap();
+    assert!(scene.warnings.is_empty(), "{:?}", scene.warnings);
+    // The measured gap is of the scan's noise (its vertices poke out up to the amplitude, evenly
+    // spread): 2.5 medians of it.
+    let gap = scene.layer_gap_abs;
+    assert!(gap > 0.8 * common::COINCIDENT_NOISE && gap <= 1.5 * common::COINCIDENT_NOISE, "gap {gap}");
+    scene.view.landmarks = false;
+    let mut cam = Camera::default();
+    cam.frame(&scene.visible_bounds());
+    cam.orbit(-30.0, 20.0);
+    let mut r = SceneRenderer::new(&gpu.device);
+    let both = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    check_against(&both, "coincident_layers.png");
+    scene.view.layer_mut(Layer::Target).visible = false;
+    let alone = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    scene.view.layer_mut(Layer::Target).visible = true;
+    let through = scan_showing_through(&both, &alone);
+    assert!(through < 0.005, "the scan speckles through the fitted layer on {:.2} % of it", 100.0 * through);
+    // Without the measured gap (the fixed 0.1 % pull alone) the noisy scan does speckle through:
+    // the check above can fail.
+    scene.layer_gap_abs = 0.0;
+    let speckled = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    let without = scan_showing_through(&speckled, &alone);
+    assert!(without > 0.05, "without the gap pull only {:.2} % shows through", 100.0 * without);
+}
+
+#[test]
+fn the_confidence_and_provenance_shadings_colour_the_fitted_mesh() {
+    let Some(gpu) = gpu_or_skip() else { return };
+    let d = common::fresh_dir("render-confidence");
+    common::write_coincident_registration(&d);
+    let mut scene = Scene::load(&d).unwrap();
+    let q = scene.quality.clone().expect("quality.json is loaded");
+    let [fitted, filled, _] = q.counts();
+    assert!(fitted > 0 && filled > 0, "{:?}", q.counts());
+    scene.view.landmarks = false;
+    scene.view.layer_mut(Layer::Target).visible = false;
+    let mut cam = Camera::default();
+    cam.frame(&scene.visible_bounds());
+    let mut r = SceneRenderer::new(&gpu.device);
+    let smooth = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    scene.view.shading = Shading::Confidence;
+    let conf = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    check_against(&conf, "coincident_confidence.png");
+    assert!(compare(&smooth, &conf).0 > (W * H / 20) as usize, "the confidence changes the colours");
+    // Confident (green) and unconfident (red to orange: the hole and the crop) parts both show.
+    let share = |img: &image::RgbaImage, f: &dyn Fn(i32, i32, i32) -> bool| {
+        img.pixels().filter(|p| f(p[0] as i32, p[1] as i32, p[2] as i32)).count() as f64 / (W * H) as f64
+    };
+    let green = share(&conf, &|r, g, b| g > r + 40 && b < 60);
+    let red = share(&conf, &|r, g, b| r > g + 40 && b < 60);
+    assert!(green > 0.05 && red > 0.005, "green {green:.3}, red {red:.3}");
+    scene.view.shading = Shading::Provenance;
+    let prov = r.render_to_image(&gpu, &scene, &cam, W, H).unwrap();
+    assert!(compare(&conf, &prov).0 > (W * H / 20) as usize, "provenance is another colouring");
+    let blue = share(&prov, &|r, g, b| b > g + 30 && g > r + 30);
+    let orange = share(&prov, &|r, g, b| r > g + 20 && g > b + 60);
+    assert!(blue > 0.05 && orange > 0.005, "fitted blue {blue:.3}, filled orange {orange:.3}");
+    // The hovered vertex: a ray through a fitted vertex finds it.
+    // (A filled vertex inside the hole, not on the mesh's outer edge, where a ray may graze past.)
+    let hole = glam::DVec2::new(-0.35 * 1.2, 0.3 * 1.2);
+    let v = (0..q.provenance.len())
+        .filter(|&i| q.provenance[i] == fr_core::quality::Provenance::Filled)
+        .min_by(|&i, &j| scene.fitted.positions[i].truncate().distance(hole).total_cmp(&scene.fitted.positions[j].truncate().distance(hole)))
+        .unwrap();
+    let p = scene.fitted.positions[v];
+    let (x, y, _) = cam.project(p, W as f32, H as f32).expect("on screen");
+    let (o, dir) = cam.ray(x, y, W as f32, H as f32);
+    let hovered = scene.fitted_vertex_at(o, dir).expect("the ray hits the fitted mesh");
+    assert!(scene.fitted.positions[hovered].distance(p) < 0.08, "hovered {hovered} for {v}");
+}

@@ -251,3 +251,65 @@ fn closing_with_unsaved_changes_asks_first() {
     assert!(!h.state().scene.as_ref().unwrap().dirty);
     assert!(d.join("landmarks_corrected.json").is_file() && !d.join(AUTOSAVE_NAME).exists());
 }
+
+#[test]
+fn the_file_picker_opens_a_registration_and_fills_a_new_registration_field() {
+    use fr_viewer::app::Pick;
+    let d = common::fresh_dir("ui-picker");
+    common::write_coincident_registration(&d);
+    // egui_file labels folders and files with emoji (📁, 🗋) that egui 0.37's default fonts do
+    // not have: the app draws them as boxes (egui's default), the harness would panic. Its path
+    // fields have no accessible names (egui_file's widgets): the accessibility check is off here.
+    let mut h = Harness::builder()
+        .with_size(egui::vec2(1100.0, 800.0))
+        .allow_missing_glyphs()
+        .with_accessibility_check(false)
+        .build_eframe(move |cc| ViewerApp::new(cc, None));
+    h.run();
+    // "Browse…" beside the folder field opens the in-window picker there; "Choose" opens it.
+    h.state_mut().open_text = d.display().to_string();
+    h.get_all_by_label("Browse…").next().expect("a Browse… button").click();
+    h.run();
+    assert_eq!(h.state().picker.as_ref().map(|p| p.0), Some(Pick::OpenFolder));
+    h.get_by_label("Choose").click();
+    h.run();
+    assert!(h.state().picker.is_none());
+    assert!(h.state().error.is_none(), "{:?}", h.state().error);
+    assert_eq!(h.state().scene.as_ref().map(|s| s.files.dir.clone()), Some(d.clone()));
+    // A file for the new registration: pick source.obj in the folder.
+    h.state_mut().open_picker(Pick::Source, &d);
+    h.run();
+    h.get_by_label("🗋 source.obj").click();
+    h.run();
+    h.get_by_label("Choose").click();
+    h.run();
+    assert!(h.state().picker.is_none());
+    assert_eq!(std::path::PathBuf::from(&h.state().new_reg.source), d.join("source.obj"));
+}
+
+#[test]
+fn the_confidence_shading_shows_its_figures_and_the_hovered_vertex() {
+    let d = common::fresh_dir("ui-confidence");
+    common::write_coincident_registration(&d);
+    let mut h = harness(Some(d));
+    h.run();
+    assert!(h.state().scene.as_ref().unwrap().quality.is_some());
+    // The headline from quality.json is in the side panel.
+    h.get_by_label_contains("Surface error before the final projection");
+    h.get_by_label("Confidence").click();
+    h.run();
+    assert_eq!(h.state().scene.as_ref().unwrap().view.shading, Shading::Confidence);
+    h.get_by_label_contains("mean confidence");
+    // Hovering the fitted face reads out the vertex under the pointer.
+    let rect = h.state().view_rect.expect("the view was laid out");
+    let p = h.state().scene.as_ref().unwrap().fitted.positions[16 * 33 + 16];
+    let (x, y, _) = h.state().camera.project(p, rect.width(), rect.height()).unwrap();
+    h.hover_at(rect.min + egui::vec2(x, y));
+    h.run();
+    let v = h.state().hovered_vertex.expect("a vertex under the pointer");
+    let s = h.state().scene.as_ref().unwrap();
+    assert!(s.fitted.positions[v].distance(p) < 0.1, "hovered vertex {v}");
+    h.get_by_label("Provenance").click();
+    h.run();
+    assert_eq!(h.state().scene.as_ref().unwrap().view.shading, Shading::Provenance);
+}

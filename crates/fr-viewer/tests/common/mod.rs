@@ -139,3 +139,72 @@ pub fn write_small_textured_registration(dir: &Path) {
     fr_core::io::write_obj(dir.join("source.obj"), &source, None).unwrap();
     fr_core::io::write_obj(dir.join("registered.obj"), &fitted, Some(&mat("fitted_face", "texture.png"))).unwrap();
 }
+
+/// Deterministic noise in [-1, 1] for grid vertex `k`.
+fn noise(k: usize) -> f64 {
+    let mut x = (k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD1B5_4A32_D192_ED03;
+    x ^= x >> 31;
+    x = x.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x ^= x >> 29;
+    (x >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+}
+
+/// Noise amplitude of [`write_coincident_registration`]'s scan along z (scan units).
+pub const COINCIDENT_NOISE: f64 = 0.01;
+
+/// A registration whose fitted mesh lies exactly on the scan's underlying smooth surface, as a
+/// fit that is not snapped onto the scan does: the scan is that surface with noise of
+/// ±[`COINCIDENT_NOISE`] along z at its vertices, a round hole and a crop at +x; the fitted
+/// mesh is the source grid on the smooth surface. quality.json is fr-core's
+/// `quality::assess` of it (the CLI's computation).
+pub fn write_coincident_registration(dir: &Path) {
+    let smooth = |x: f64, y: f64| DVec3::new(1.2 * x, 1.2 * y, 1.2 * face(x, y));
+    let source = grid(33, |x, y| DVec3::new(x, y, face(x, y)));
+    let full = grid(65, |x, y| {
+        let k = ((x + 1.0) * 32.0).round() as usize + 65 * ((y + 1.0) * 32.0).round() as usize;
+        smooth(x, y) + DVec3::Z * COINCIDENT_NOISE * noise(k)
+    });
+    // The hole and the crop: drop the triangles whose centroid (grid units) lies in them.
+    let keep = |t: &[u32; 3]| {
+        let c = t.iter().map(|&v| full.positions[v as usize]).sum::<DVec3>() / 3.0 / 1.2;
+        (c.x + 0.35).powi(2) + (c.y - 0.3).powi(2) > 0.2 * 0.2 && c.x < 0.7
+    };
+    let target = Mesh::new(full.positions.clone(), full.triangles.iter().copied().filter(keep).collect());
+    let fitted = source.with_positions(source.positions.iter().map(|p| smooth(p.x, p.y)).collect());
+    let sl: Vec<SourceLandmark> = [(16, 16), (16, 8), (8, 20), (24, 20)]
+        .iter()
+        .enumerate()
+        .map(|(k, &(i, j))| SourceLandmark { name: format!("lm_{k}"), vertex: (j * 33 + i) as u32 })
+        .collect();
+    let tl: Vec<TargetLandmark> = sl
+        .iter()
+        .map(|l| TargetLandmark { name: l.name.clone(), position: fitted.positions[l.vertex as usize].to_array(), triangle: None, barycentric: None })
+        .collect();
+    fr_core::io::write_obj(dir.join("source.obj"), &source, None).unwrap();
+    fr_core::io::write_obj(dir.join("target.obj"), &target, None).unwrap();
+    fr_core::io::write_obj(dir.join("registered.obj"), &fitted, None).unwrap();
+    fr_core::io::write_source_landmarks(dir.join("source_landmarks.json"), &sl).unwrap();
+    fr_core::io::write_target_landmarks(dir.join("landmarks_target.json"), &tl).unwrap();
+    let bvh = fr_core::bvh::Bvh::from_mesh(&target);
+    let (face_normals, border) = (target.face_normals(), target.border_vertices());
+    let rt = fr_core::correspondence::SurfaceTarget { mesh: &target, bvh: &bvh, face_normals: &face_normals, border: &border };
+    let input = fr_core::quality::QualityInput { source: &source, fitted: &fitted.positions, pre_projection: &fitted.positions, target: &rt, landmarks: &[] };
+    let params = fr_core::pipeline::RegisterParams::default();
+    let quality = fr_core::quality::assess(&input, &params.refine, params.face_gate, &[]);
+    fr_core::io::write_json(dir.join(fr_core::io::output::QUALITY), &quality).unwrap();
+    let report = serde_json::json!({
+        "tool": "fr", "command": "register", "total_seconds": 0.25,
+        "inputs": {"src": "source.obj", "tgt": "target.obj", "src_landmarks": "source_landmarks.json", "tgt_landmarks": null},
+        "summary": quality.summary,
+        "registration": {
+            "inputs": {"source": "source.obj", "target": "target.obj", "source_landmarks": "source_landmarks.json", "target_landmarks": null},
+            "params": {"mode": "seed"},
+            "target_diagonal": target.bounds().diagonal(),
+            "alignment": {"method": "hand-made"},
+            "surface_error": {"mean": 0.0, "median": 0.0, "p95": 0.0, "max": 0.0, "count": 900},
+            "landmarks": [],
+            "timings": [{"stage": "tps", "seconds": 0.01}]
+        }
+    });
+    fr_core::io::write_json(dir.join("report.json"), &report).unwrap();
+}
