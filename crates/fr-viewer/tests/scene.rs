@@ -188,3 +188,34 @@ fn loads_a_pipeline_registration_of_the_bundled_case() {
     );
     assert!(update < 200.0 && pick < 50.0);
 }
+
+#[test]
+fn a_corrupt_quality_file_is_a_warning_naming_it_and_the_registration_still_opens() {
+    let d = common::fresh_dir("corrupt-quality");
+    common::write_coincident_registration(&d);
+    assert!(Scene::load(&d).unwrap().quality.is_some(), "the good file is read");
+    let q = d.join("quality.json");
+    let good: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&q).unwrap()).unwrap();
+    let with = |key: &str, k: usize, v: serde_json::Value| {
+        let mut j = good.clone();
+        j["vertices"][key][k] = v;
+        j.to_string()
+    };
+    let bad_cases = [
+        ("{\"vertices\": ".to_string(), "quality.json"),
+        (r#"{"vertices": {"provenance": ["fitted"], "confidence": [0.5]}}"#.to_string(), "for a fitted mesh of"),
+        (with("provenance", 3, "guessed".into()), "provenance 3 is \"guessed\""),
+        (with("confidence", 5, 1.5.into()), "confidence 5 is 1.5, not a number in [0, 1]"),
+    ];
+    for (text, needle) in bad_cases {
+        std::fs::write(&q, text).unwrap();
+        let s = Scene::load(&d).unwrap();
+        assert!(s.quality.is_none());
+        let w = s.warnings.iter().find(|w| w.contains("confidence and provenance not shown")).unwrap_or_else(|| panic!("{:?}", s.warnings));
+        assert!(w.contains(&q.display().to_string()) && w.contains(needle), "{w}");
+    }
+    // A folder from before quality.json: no warning, no quality.
+    std::fs::remove_file(&q).unwrap();
+    let s = Scene::load(&d).unwrap();
+    assert!(s.quality.is_none() && s.warnings.iter().all(|w| !w.contains("quality")), "{:?}", s.warnings);
+}
