@@ -145,6 +145,9 @@ pub struct JobInputs {
     pub texture: Option<(TextureInput, TextureParams)>,
     /// Which shape prior `basis` is, for the report.
     pub prior: PriorSection,
+    /// The output folder's `registered.glb` also gets `COLOR_0`, the confidence's colour
+    /// (`--confidence-colors`).
+    pub confidence_colors: bool,
 }
 
 impl JobInputs {
@@ -181,7 +184,8 @@ impl PriorSection {
 
 /// What a job computed.
 pub struct JobResult {
-    /// The registration (fitted model, target landmarks, the pipeline's report).
+    /// The registration (fitted model, target landmarks, the pipeline's report, its quality:
+    /// per-vertex provenance and confidence with the headline, [`crate::quality`]).
     pub registration: Registration,
     /// The texture step's report section (`None` without a texture step).
     pub texture: Option<TextureSection>,
@@ -193,6 +197,8 @@ pub struct JobResult {
     pub texture_seconds: f64,
     /// Which shape prior the fit used.
     pub prior: PriorSection,
+    /// As [`JobInputs::confidence_colors`].
+    pub confidence_colors: bool,
 }
 
 /// Runs a job: the registration, then the texture step when asked for. `progress` gets the
@@ -228,7 +234,15 @@ pub fn run(inputs: &JobInputs, progress: Option<Progress>) -> Result<JobResult> 
             (Some(s), Some(synth))
         }
     };
-    Ok(JobResult { registration, texture, images, register_seconds, texture_seconds: t_tex.elapsed().as_secs_f64(), prior: inputs.prior.clone() })
+    Ok(JobResult {
+        registration,
+        texture,
+        images,
+        register_seconds,
+        texture_seconds: t_tex.elapsed().as_secs_f64(),
+        prior: inputs.prior.clone(),
+        confidence_colors: inputs.confidence_colors,
+    })
 }
 
 /// The neutral of an expression session: registered by the session, or an existing fit reused.

@@ -229,7 +229,7 @@ fn session_inputs(
     let (neutral_input, source, source_landmarks, image) = match reuse {
         None => {
             let params = RegisterParams { mode: Mode::Refined, ..Default::default() };
-            let (job, _) = job_inputs(src, neutral, "neutral", slm, None, params, texture, true)?;
+            let (job, _) = job_inputs(src, neutral, "neutral", slm, None, params, texture, true, false)?;
             let job = job.for_neutral();
             let image = image_of(neutral, &job.target);
             let (source, landmarks) = (job.source.clone(), job.source_landmarks.clone());

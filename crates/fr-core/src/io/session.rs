@@ -74,6 +74,7 @@ impl SessionFiles {
             texture: self.texture,
             prior: true,
             prior_cache: None,
+            confidence_colors: false,
         }
     }
 
