@@ -213,8 +213,8 @@ pub fn run(inputs: &JobInputs, progress: Option<Progress>) -> Result<JobResult> 
     };
     let t_reg = Instant::now();
     let basis = (!inputs.basis.is_empty()).then_some(&inputs.basis);
-    // The scan is prepared once: the registration's BVH also serves the texture transfer when
-    // cleaning left the scan as it was (else the transfer indexes the scan as read).
+    // The scan is prepared once; its BVH also serves the texture transfer (see
+    // `PreparedTarget::transfer_target`).
     pipeline::check_inputs(&input, basis, &inputs.params)?;
     let prepared = PreparedTarget::new(&inputs.target, &inputs.names.target, &inputs.params, progress)?;
     let registration = pipeline::register_prepared(&input, &prepared, basis, &inputs.params, progress)?;
@@ -224,12 +224,7 @@ pub fn run(inputs: &JobInputs, progress: Option<Progress>) -> Result<JobResult> 
         None => (None, None),
         Some((TextureInput::Skipped(reason), params)) => (Some(TextureSection::skipped(reason.clone(), params.clone())), None),
         Some((TextureInput::Ready { image, name, fallback }, params)) => {
-            let unchanged = prepared.mesh.positions == inputs.target.positions && prepared.mesh.triangles == inputs.target.triangles;
-            let tt = if unchanged {
-                TextureTarget::with_bvh(&inputs.target, &inputs.names.target, &prepared.bvh)?
-            } else {
-                TextureTarget::new(&inputs.target, &inputs.names.target)?
-            };
+            let tt = prepared.transfer_target(&inputs.target, &inputs.names.target)?;
             let (s, synth) = texture_on(&registration.fitted, &tt, image, name, fallback.as_ref(), params, t_tex)?;
             (Some(s), Some(synth))
         }

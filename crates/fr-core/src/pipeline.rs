@@ -21,6 +21,7 @@ use crate::metrics::{self, ErrorStats};
 use crate::quality::{self, Quality, QualityInput};
 use crate::refine::{self, Anchor, RefineParams, RefineStage};
 use crate::spatial::PointTree;
+use crate::texture::TextureTarget;
 use crate::tps::Tps;
 use crate::{Error, Mesh, Progress, Result};
 
@@ -367,6 +368,17 @@ impl PreparedTarget {
             search: SearchCloud { points, normals, border: search_border, tree, subset },
             timings: clock.timings,
         })
+    }
+
+    /// The texture transfer's target on `scan`, the mesh this target was prepared from (named
+    /// `what`): it borrows this BVH when cleaning left the scan as it was, else indexes the scan
+    /// as read (the transfer samples the scan's own UVs).
+    pub fn transfer_target<'a>(&'a self, scan: &'a Mesh, what: &str) -> Result<TextureTarget<'a>> {
+        if self.mesh.positions == scan.positions && self.mesh.triangles == scan.triangles {
+            TextureTarget::with_bvh(scan, what, &self.bvh)
+        } else {
+            TextureTarget::new(scan, what)
+        }
     }
 
     /// The surface the basis fit and the refinement pair with.

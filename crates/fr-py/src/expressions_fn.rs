@@ -9,13 +9,11 @@ use fr_core::io::{self, job, output, session};
 use fr_core::job::{NeutralInput, ReusedNeutral, SessionInputs, SessionResult};
 use fr_core::pipeline::{Mode, RegisterParams};
 use fr_core::track::{SessionScan, TrackParams};
-use glam::DVec3;
-use numpy::ndarray::{Array2, Array3};
-use numpy::{IntoPyArray, PyArray2, PyArray3};
+use numpy::{PyArray2, PyArray3};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use crate::{LandmarkArg, MeshArg, PyMesh, Registration, bad, job_inputs, landmark_arg, load_mesh, mesh_arg, raise, rows3};
+use crate::{LandmarkArg, MeshArg, PyMesh, Registration, bad, fields_array, job_inputs, landmark_arg, load_mesh, mesh_arg, points_array, raise};
 
 /// The result of `fr.expressions`.
 #[pyclass(module = "fr._fr", frozen)]
@@ -26,18 +24,12 @@ pub struct Expressions {
     report_json: Vec<u8>,
 }
 
-fn stack<'py>(py: Python<'py>, fields: Vec<&[DVec3]>, n: usize) -> Bound<'py, PyArray3<f64>> {
-    let flat: Vec<f64> = fields.iter().flat_map(|f| rows3(f)).collect();
-    Array3::from_shape_vec((fields.len(), n, 3), flat).expect("k×n×3").into_pyarray(py)
-}
-
 #[pymethods]
 impl Expressions {
     /// The fitted neutral's vertices, float64 (N, 3) (the source's vertex order).
     #[getter]
     fn neutral<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
-        let p = &self.result.fitted.positions;
-        Array2::from_shape_vec((p.len(), 3), rows3(p)).expect("n×3").into_pyarray(py)
+        points_array(py, &self.result.fitted.positions)
     }
 
     /// The fitted neutral as an `fr.Mesh` (the source's faces and UVs).
@@ -58,14 +50,14 @@ impl Expressions {
     #[getter]
     fn deltas<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f64>> {
         let t = &self.result.tracking.targets;
-        stack(py, t.iter().map(|(_, t)| t.displacement.as_slice()).collect(), self.result.fitted.positions.len())
+        fields_array(py, &t.iter().map(|(_, t)| t.displacement.as_slice()).collect::<Vec<_>>(), self.result.fitted.positions.len())
     }
 
     /// Each tracked scan's fit in its own scan's frame, float64 (K, N, 3) (NAME/registered.obj).
     #[getter]
     fn fits<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f64>> {
         let t = &self.result.tracking.targets;
-        stack(py, t.iter().map(|(_, t)| t.positions.as_slice()).collect(), self.result.fitted.positions.len())
+        fields_array(py, &t.iter().map(|(_, t)| t.positions.as_slice()).collect::<Vec<_>>(), self.result.fitted.positions.len())
     }
 
     /// `report.json` as JSON text.

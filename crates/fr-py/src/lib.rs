@@ -141,6 +141,19 @@ fn rows3(v: &[DVec3]) -> Vec<f64> {
     v.iter().flat_map(|p| [p.x, p.y, p.z]).collect()
 }
 
+/// Points as a float64 (N, 3) array.
+fn points_array<'py>(py: Python<'py>, v: &[DVec3]) -> Bound<'py, PyArray2<f64>> {
+    Array2::from_shape_vec((v.len(), 3), rows3(v)).expect("3 values per point").into_pyarray(py)
+}
+
+/// Fields of `n` points each (displacements or positions on one mesh) as a float64 (K, n, 3)
+/// array. Every field fr-core returns for a mesh has one point per vertex; another length is a
+/// bug, and panics.
+fn fields_array<'py, F: AsRef<[DVec3]>>(py: Python<'py>, fields: &[F], n: usize) -> Bound<'py, PyArray3<f64>> {
+    let flat: Vec<f64> = fields.iter().flat_map(|f| rows3(f.as_ref())).collect();
+    Array3::from_shape_vec((fields.len(), n, 3), flat).expect("every field has n points").into_pyarray(py)
+}
+
 /// A triangle mesh: vertices, faces, optional UVs and texture image.
 #[pyclass(name = "Mesh", module = "fr._fr", frozen)]
 struct PyMesh {
@@ -195,8 +208,7 @@ impl PyMesh {
     /// Vertex positions, float64 (N, 3).
     #[getter]
     fn vertices<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
-        let n = self.mesh.positions.len();
-        Array2::from_shape_vec((n, 3), rows3(&self.mesh.positions)).expect("n×3").into_pyarray(py)
+        points_array(py, &self.mesh.positions)
     }
 
     /// Triangles, int64 (M, 3).
@@ -309,8 +321,7 @@ impl Registration {
     /// The fitted source's vertices, float64 (N, 3).
     #[getter]
     fn vertices<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
-        let p = &self.result.registration.fitted.positions;
-        Array2::from_shape_vec((p.len(), 3), rows3(p)).expect("n×3").into_pyarray(py)
+        points_array(py, &self.result.registration.fitted.positions)
     }
 
     /// The fitted model as an `fr.Mesh` (the source's faces and UVs).

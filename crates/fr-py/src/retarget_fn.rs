@@ -6,11 +6,10 @@ use fr_core::animation::{self, RetargetParams, RetargetReport, ScaleMode};
 use fr_core::io::{self, GlbOptions, MorphAnimation};
 use glam::DVec3;
 use numpy::PyArray3;
-use numpy::ndarray::Array3;
-use numpy::{IntoPyArray, PyArrayMethods};
+use numpy::PyArrayMethods;
 use pyo3::prelude::*;
 
-use crate::{Dtype, bad, check_array, load_mesh, mesh_arg, raise};
+use crate::{Dtype, bad, check_array, fields_array, load_mesh, mesh_arg, raise};
 
 /// The result of `fr.retarget`.
 #[pyclass(module = "fr._fr", frozen)]
@@ -27,9 +26,7 @@ impl Retargeted {
     /// Per-vertex displacements on the registered model, float64 (T, N, 3).
     #[getter]
     fn deltas<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f64>> {
-        let n = self.fitted.positions.len();
-        let flat: Vec<f64> = self.fields.iter().flatten().flat_map(|d| [d.x, d.y, d.z]).collect();
-        Array3::from_shape_vec((self.fields.len(), n, 3), flat).expect("t×n×3").into_pyarray(py)
+        fields_array(py, &self.fields, self.fitted.positions.len())
     }
 
     /// The morph target names.

@@ -26,6 +26,17 @@ pub struct TextureOptions {
     pub allow_missing: bool,
 }
 
+impl TextureOptions {
+    /// The command-line arguments that ask for these options (`--texture …`).
+    pub fn arguments(&self) -> Vec<String> {
+        let mut a = vec!["--texture".into(), "--texture-size".into(), self.size.to_string(), "--texture-padding".into(), self.padding.to_string()];
+        if self.allow_missing {
+            a.push("--allow-missing-texture".into());
+        }
+        a
+    }
+}
+
 impl Default for TextureOptions {
     fn default() -> Self {
         TextureOptions { size: 2048, padding: 16, allow_missing: false }
@@ -105,11 +116,7 @@ impl RegisterFiles {
             a.push("--confidence-colors".into());
         }
         if let Some(t) = &self.texture {
-            a.push("--texture".into());
-            a.extend(["--texture-size".into(), t.size.to_string(), "--texture-padding".into(), t.padding.to_string()]);
-            if t.allow_missing {
-                a.push("--allow-missing-texture".into());
-            }
+            a.extend(t.arguments());
         }
         a
     }

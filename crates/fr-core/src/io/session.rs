@@ -107,11 +107,7 @@ impl SessionFiles {
             push("--config", display(p));
         }
         if let Some(t) = &self.texture {
-            a.push("--texture".into());
-            a.extend(["--texture-size".into(), t.size.to_string(), "--texture-padding".into(), t.padding.to_string()]);
-            if t.allow_missing {
-                a.push("--allow-missing-texture".into());
-            }
+            a.extend(t.arguments());
         }
         a
     }
