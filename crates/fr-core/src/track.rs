@@ -120,7 +120,9 @@ pub struct TrackParams {
     /// Stage 1: the prior blendshapes and the head motion.
     pub prior: StageParams,
     /// Stages 2 and 3: the local fits (they start less stiff, stage 1 has placed the face, and end
-    /// stiffer: `regularization` 0.03).
+    /// stiffer: `regularization` 0.03). A partial object keeps these defaults for the fields it
+    /// does not give (not [`StageParams`]' own).
+    #[serde(deserialize_with = "local_stage")]
     pub local: StageParams,
     /// Centres of each active mode's gain field (stage 2). Default 10; 0 turns the stage off.
     pub gain_centres: usize,
@@ -168,6 +170,19 @@ impl Default for TrackParams {
             min_fitted_fraction: 0.7,
         }
     }
+}
+
+/// The local stages' parameters from a partial JSON object: the fields it gives over
+/// [`TrackParams::default`]'s `local` (unknown fields refused).
+fn local_stage<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<StageParams, D::Error> {
+    use serde::de::Error as _;
+    let given = serde_json::Map::<String, serde_json::Value>::deserialize(d)?;
+    let mut merged = match serde_json::to_value(TrackParams::default().local) {
+        Ok(serde_json::Value::Object(m)) => m,
+        _ => return Err(D::Error::custom("local: cannot take the defaults")),
+    };
+    merged.extend(given);
+    serde_json::from_value(serde_json::Value::Object(merged)).map_err(D::Error::custom)
 }
 
 impl TrackParams {
@@ -1021,6 +1036,19 @@ mod tests {
         // Each field is local: somewhere it is well above the uniform weight.
         let peaks: Vec<f64> = f.iter().map(|g| g.iter().cloned().fold(0.0, f64::max)).collect();
         assert!(peaks.iter().all(|&p| p > 2.0 / 12.0), "a field is nowhere twice the uniform weight 1/12: peaks {peaks:?}");
+    }
+
+    #[test]
+    fn a_partial_local_stage_keeps_the_local_defaults() {
+        let p: TrackParams = serde_json::from_str(r#"{"local": {"samples": 900}, "prior": {"samples": 700}}"#).unwrap();
+        let d = TrackParams::default();
+        assert_eq!((p.local.samples, p.prior.samples), (900, 700));
+        assert_eq!(p.local.regularization, d.local.regularization);
+        assert_eq!(p.local.initial_regularization, d.local.initial_regularization);
+        assert_ne!(d.local.regularization, StageParams::default().regularization, "the local defaults differ from a stage's own");
+        assert_eq!(p.prior.regularization, d.prior.regularization);
+        let e = serde_json::from_str::<TrackParams>(r#"{"local": {"no_such_field": 1}}"#).unwrap_err().to_string();
+        assert!(e.contains("no_such_field"), "{e}");
     }
 
     #[test]
