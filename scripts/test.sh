@@ -4,7 +4,8 @@
 #     offscreen-render, UI and real-window tests; with them in place those tests must run
 #     (FR_REQUIRE_GPU_TESTS=1), never skip;
 #   - the Khronos glTF validator (npm), so the tests check every GLB fr writes;
-# then `cargo test --workspace`, then the Python package (crates/fr-py) built once into a venv
+# then `cargo clippy --workspace --all-targets -- -D warnings` (lints are errors),
+# `cargo test --workspace`, then the Python package (crates/fr-py) built once into a venv
 # under target/ (with pytest, numpy and Ray 2.60) and its pytest tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -36,6 +37,10 @@ if command -v npm >/dev/null 2>&1; then
 else
   echo "test.sh: npm not found: GLB files will not be checked by the Khronos validator" >&2
 fi
+# Lints before tests: a lint fails the run in seconds once the tree is built. (Clippy checks
+# the dependencies in its own metadata-only mode, so it does not reuse the test build's
+# compiled dependencies; see the README for what it adds to a clean CI run.)
+cargo clippy --workspace --all-targets -- -D warnings
 cargo test --workspace
 
 # Python: `pip install ./crates/fr-py` (the README's command) into target/py-venv, then pytest.

@@ -22,9 +22,20 @@ pub fn usage(msg: impl Into<String>) -> anyhow::Error {
     anyhow::Error::new(UsageError(msg.into()))
 }
 
-/// True when both paths exist and name the same file.
-pub fn same_file(a: &Path, b: &Path) -> bool {
-    fr_core::io::same_file(a, b)
+pub use fr_core::io::same_file;
+
+/// Joins an error chain into one line, dropping causes already contained in the message before.
+pub fn dedup_chain(parts: &[String]) -> String {
+    let mut out = String::new();
+    for p in parts {
+        if !out.contains(p.as_str()) {
+            if !out.is_empty() {
+                out.push_str(": ");
+            }
+            out.push_str(p);
+        }
+    }
+    out
 }
 
 /// Threads rayon uses (`RAYON_NUM_THREADS`, else the available parallelism).

@@ -23,6 +23,9 @@
 //! sample of vertices ([`deformation_jacobians`]): it captures the registration's similarity
 //! (scale *and* rotation) and its smooth non-rigid part, but not the vertex-level noise of a
 //! dense refinement, which per-vertex deformation gradients would amplify.
+//!
+//! **Data** (`data`, re-exported here): the region, marker, trajectory and morph-animation
+//! types with their file-level checks; [`crate::io`] reads and writes them.
 
 use std::time::Instant;
 
@@ -31,8 +34,12 @@ use nalgebra::DMatrix;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::io::{Marker, MorphAnimation, RegionFile, RegionSpec};
+mod data;
+
+pub use data::{Marker, MarkerTrajectories, MorphAnimation, RegionFile, RegionSpec, check_marker_list, check_markers, check_region_file};
+
 use crate::mvc::{MvcRegion, MvcReport};
+use crate::topology::Edges;
 use crate::tps::Tps;
 use crate::{Error, Mesh, Result};
 
@@ -86,7 +93,7 @@ impl RegionSet {
     /// the loop: loops run counter-clockwise seen from outside); no vertex in two interiors, nor
     /// interior to one region and on the boundary of another.
     pub fn new(rest: &Mesh, file: &RegionFile, what: &str) -> Result<RegionSet> {
-        crate::io::check_region_file(file, what)?;
+        check_region_file(file, what)?;
         let n = rest.positions.len();
         let topo = Topology::new(rest);
         let err = |m: String| Error::InvalidRegions { what: what.to_string(), message: m };
@@ -169,28 +176,25 @@ impl RegionSet {
     }
 }
 
-/// Edge and half-edge structure of a mesh, for the region checks.
-struct Topology {
-    /// Undirected edges (a < b).
-    edges: std::collections::HashSet<(u32, u32)>,
-    /// Half-edge (a → b) → triangle.
-    half: std::collections::HashMap<(u32, u32), u32>,
-    /// Triangles around each undirected edge.
-    triangles: Vec<[u32; 3]>,
+/// The rest mesh's adjacency for the region checks: its edges and the triangles they come from.
+struct Topology<'a> {
+    edges: Edges,
+    triangles: &'a [[u32; 3]],
 }
 
-impl Topology {
-    fn new(mesh: &Mesh) -> Topology {
-        let mut edges = std::collections::HashSet::with_capacity(mesh.triangles.len() * 2);
-        let mut half = std::collections::HashMap::with_capacity(mesh.triangles.len() * 3);
-        for (f, t) in mesh.triangles.iter().enumerate() {
-            for k in 0..3 {
-                let (a, b) = (t[k], t[(k + 1) % 3]);
-                edges.insert((a.min(b), a.max(b)));
-                half.entry((a, b)).or_insert(f as u32);
-            }
-        }
-        Topology { edges, half, triangles: mesh.triangles.clone() }
+impl Topology<'_> {
+    fn new(mesh: &Mesh) -> Topology<'_> {
+        Topology { edges: Edges::new(mesh.positions.len(), &mesh.triangles), triangles: &mesh.triangles }
+    }
+
+    /// Whether `a` and `b` share a mesh edge.
+    fn has_edge(&self, a: u32, b: u32) -> bool {
+        self.edges.find(a, b).is_some()
+    }
+
+    /// The lowest triangle whose winding runs along `a → b`.
+    fn half(&self, a: u32, b: u32) -> Option<u32> {
+        self.edges.faces_along(self.triangles, a, b).next()
     }
 }
 
@@ -201,6 +205,23 @@ fn region_interior(topo: &Topology, spec: &RegionSpec, n: usize) -> std::result:
     if let Some(&v) = lp.iter().chain(spec.interior.iter().flatten()).find(|&&v| v as usize >= n) {
         return Err(format!("vertex {v} is out of range (the mesh has {n} vertices)"));
     }
+    let on_loop = loop_vertices(lp, n)?;
+    let loop_edges = loop_edges(topo, lp)?;
+    let sides = LoopSides::flood(topo, lp, &loop_edges);
+    if sides.left.iter().zip(&sides.right).any(|(&l, &r)| l && r) {
+        return Err(
+            "the boundary loop does not enclose its interior: the two sides of the loop are connected (does it cross itself or run into a mesh border?)".into(),
+        );
+    }
+    let (lv, rv) = (sides.vertices(topo, &sides.left, &on_loop), sides.vertices(topo, &sides.right, &on_loop));
+    match &spec.interior {
+        Some(given) => given_interior(given, &on_loop, &lv, &rv),
+        None => Ok(sides.enclosed(topo, &loop_edges, lv, rv)),
+    }
+}
+
+/// The loop's vertices as flags over `0..n`; an error when one appears twice.
+fn loop_vertices(lp: &[u32], n: usize) -> std::result::Result<Vec<bool>, String> {
     let mut on_loop = vec![false; n];
     for (i, &v) in lp.iter().enumerate() {
         if on_loop[v as usize] {
@@ -208,11 +229,16 @@ fn region_interior(topo: &Topology, spec: &RegionSpec, n: usize) -> std::result:
         }
         on_loop[v as usize] = true;
     }
+    Ok(on_loop)
+}
+
+/// The loop's edges `(lo, hi)`; an error when consecutive vertices share no mesh edge.
+fn loop_edges(topo: &Topology, lp: &[u32]) -> std::result::Result<std::collections::HashSet<(u32, u32)>, String> {
     let m = lp.len();
     let mut loop_edges = std::collections::HashSet::with_capacity(m);
     for i in 0..m {
         let (a, b) = (lp[i], lp[(i + 1) % m]);
-        if !topo.edges.contains(&(a.min(b), a.max(b))) {
+        if !topo.has_edge(a, b) {
             return Err(format!(
                 "the boundary loop is not closed along mesh edges: vertices {a} and {b} (loop positions {i} and {}) share no edge",
                 (i + 1) % m
@@ -220,51 +246,59 @@ fn region_interior(topo: &Topology, spec: &RegionSpec, n: usize) -> std::result:
         }
         loop_edges.insert((a.min(b), a.max(b)));
     }
-    // Triangles left (half-edge a→b) and right (b→a) of the directed loop, flood-filled
-    // without crossing loop edges.
-    let nt = topo.triangles.len();
-    let mut seeds_l = Vec::new();
-    let mut seeds_r = Vec::new();
-    for i in 0..m {
-        let (a, b) = (lp[i], lp[(i + 1) % m]);
-        if let Some(&f) = topo.half.get(&(a, b)) {
-            seeds_l.push(f);
+    Ok(loop_edges)
+}
+
+/// The triangles left (half-edge a→b) and right (b→a) of the directed loop, each side
+/// flood-filled from the loop without crossing loop edges.
+struct LoopSides {
+    left: Vec<bool>,
+    right: Vec<bool>,
+}
+
+impl LoopSides {
+    fn flood(topo: &Topology, lp: &[u32], loop_edges: &std::collections::HashSet<(u32, u32)>) -> LoopSides {
+        let m = lp.len();
+        let mut seeds_l = Vec::new();
+        let mut seeds_r = Vec::new();
+        for i in 0..m {
+            let (a, b) = (lp[i], lp[(i + 1) % m]);
+            if let Some(f) = topo.half(a, b) {
+                seeds_l.push(f);
+            }
+            if let Some(f) = topo.half(b, a) {
+                seeds_r.push(f);
+            }
         }
-        if let Some(&f) = topo.half.get(&(b, a)) {
-            seeds_r.push(f);
-        }
-    }
-    let flood = |seeds: &[u32]| -> Vec<bool> {
-        let mut seen = vec![false; nt];
-        let mut stack: Vec<u32> = seeds.to_vec();
-        for &s in seeds {
-            seen[s as usize] = true;
-        }
-        while let Some(f) = stack.pop() {
-            let t = topo.triangles[f as usize];
-            for k in 0..3 {
-                let (a, b) = (t[k], t[(k + 1) % 3]);
-                if loop_edges.contains(&(a.min(b), a.max(b))) {
-                    continue;
-                }
-                if let Some(&g) = topo.half.get(&(b, a)) {
-                    if !seen[g as usize] {
+        let flood = |seeds: &[u32]| -> Vec<bool> {
+            let mut seen = vec![false; topo.triangles.len()];
+            let mut stack: Vec<u32> = seeds.to_vec();
+            for &s in seeds {
+                seen[s as usize] = true;
+            }
+            while let Some(f) = stack.pop() {
+                let t = topo.triangles[f as usize];
+                for k in 0..3 {
+                    let (a, b) = (t[k], t[(k + 1) % 3]);
+                    if loop_edges.contains(&(a.min(b), a.max(b))) {
+                        continue;
+                    }
+                    if let Some(g) = topo.half(b, a)
+                        && !seen[g as usize]
+                    {
                         seen[g as usize] = true;
                         stack.push(g);
                     }
                 }
             }
-        }
-        seen
-    };
-    let left = flood(&seeds_l);
-    let right = flood(&seeds_r);
-    if (0..nt).any(|f| left[f] && right[f]) {
-        return Err(
-            "the boundary loop does not enclose its interior: the two sides of the loop are connected (does it cross itself or run into a mesh border?)".into(),
-        );
+            seen
+        };
+        LoopSides { left: flood(&seeds_l), right: flood(&seeds_r) }
     }
-    let side_vertices = |side: &[bool]| -> Vec<u32> {
+
+    /// The vertices of the triangles of `side` that are not on the loop, sorted.
+    fn vertices(&self, topo: &Topology, side: &[bool], on_loop: &[bool]) -> Vec<u32> {
+        let n = on_loop.len();
         let mut inside = vec![false; n];
         for (f, &s) in side.iter().enumerate() {
             if s {
@@ -276,63 +310,60 @@ fn region_interior(topo: &Topology, spec: &RegionSpec, n: usize) -> std::result:
             }
         }
         (0..n as u32).filter(|&v| inside[v as usize]).collect()
-    };
-    let (lv, rv) = (side_vertices(&left), side_vertices(&right));
-    match &spec.interior {
-        Some(given) => {
-            let mut seen = std::collections::HashSet::with_capacity(given.len());
-            for &v in given {
-                if on_loop[v as usize] {
-                    return Err(format!("vertex {v} is listed both on the boundary loop and in the interior"));
+    }
+
+    /// The enclosed side's vertices (`lv` left, `rv` right): the only side with triangles; else
+    /// the side that does not reach the mesh border (apart from the loop's own edges); else the
+    /// left side (loops run counter-clockwise seen from outside).
+    fn enclosed(&self, topo: &Topology, loop_edges: &std::collections::HashSet<(u32, u32)>, lv: Vec<u32>, rv: Vec<u32>) -> Vec<u32> {
+        let nl = self.left.iter().filter(|&&s| s).count();
+        let nr = self.right.iter().filter(|&&s| s).count();
+        let touches_border = |side: &[bool]| {
+            side.iter().enumerate().any(|(f, &s)| {
+                s && {
+                    let t = topo.triangles[f];
+                    (0..3).any(|k| {
+                        let (a, b) = (t[k], t[(k + 1) % 3]);
+                        topo.half(b, a).is_none() && !loop_edges.contains(&(a.min(b), a.max(b)))
+                    })
                 }
-                if !seen.insert(v) {
-                    return Err(format!("interior vertex {v} is listed twice"));
-                }
+            })
+        };
+        if nl == 0 {
+            rv
+        } else if nr == 0 {
+            lv
+        } else {
+            match (touches_border(&self.left), touches_border(&self.right)) {
+                (true, false) => rv,
+                _ => lv,
             }
-            let in_l: std::collections::HashSet<u32> = lv.iter().copied().collect();
-            let in_r: std::collections::HashSet<u32> = rv.iter().copied().collect();
-            if !given.iter().all(|v| in_l.contains(v)) && !given.iter().all(|v| in_r.contains(v)) {
-                // Name a vertex that is on neither side, or on the minority side.
-                let bad =
-                    given.iter().find(|v| !in_l.contains(v) && !in_r.contains(v)).or_else(|| given.iter().find(|v| !in_l.contains(v))).copied().unwrap_or(0);
-                return Err(format!(
-                    "interior vertex {bad} is not enclosed by the boundary loop (the listed interior lies on both sides of the loop, or off it)"
-                ));
-            }
-            let mut v = given.clone();
-            v.sort_unstable();
-            Ok(v)
-        }
-        None => {
-            // The enclosed side: the only side with triangles; else the side that does not reach
-            // the mesh border (apart from the loop's own edges); else the left side (loops run
-            // counter-clockwise seen from outside).
-            let nl = left.iter().filter(|&&s| s).count();
-            let nr = right.iter().filter(|&&s| s).count();
-            let touches_border = |side: &[bool]| {
-                side.iter().enumerate().any(|(f, &s)| {
-                    s && {
-                        let t = topo.triangles[f];
-                        (0..3).any(|k| {
-                            let (a, b) = (t[k], t[(k + 1) % 3]);
-                            !topo.half.contains_key(&(b, a)) && !loop_edges.contains(&(a.min(b), a.max(b)))
-                        })
-                    }
-                })
-            };
-            let pick = if nl == 0 {
-                &rv
-            } else if nr == 0 {
-                &lv
-            } else {
-                match (touches_border(&left), touches_border(&right)) {
-                    (true, false) => &rv,
-                    _ => &lv,
-                }
-            };
-            Ok(pick.clone())
         }
     }
+}
+
+/// A given interior, checked: off the loop, no vertex twice, all on one side of it (`lv` the
+/// left side's vertices, `rv` the right's). Returned sorted.
+fn given_interior(given: &[u32], on_loop: &[bool], lv: &[u32], rv: &[u32]) -> std::result::Result<Vec<u32>, String> {
+    let mut seen = std::collections::HashSet::with_capacity(given.len());
+    for &v in given {
+        if on_loop[v as usize] {
+            return Err(format!("vertex {v} is listed both on the boundary loop and in the interior"));
+        }
+        if !seen.insert(v) {
+            return Err(format!("interior vertex {v} is listed twice"));
+        }
+    }
+    let in_l: std::collections::HashSet<u32> = lv.iter().copied().collect();
+    let in_r: std::collections::HashSet<u32> = rv.iter().copied().collect();
+    if !given.iter().all(|v| in_l.contains(v)) && !given.iter().all(|v| in_r.contains(v)) {
+        // Name a vertex that is on neither side, or on the minority side.
+        let bad = given.iter().find(|v| !in_l.contains(v) && !in_r.contains(v)).or_else(|| given.iter().find(|v| !in_l.contains(v))).copied().unwrap_or(0);
+        return Err(format!("interior vertex {bad} is not enclosed by the boundary loop (the listed interior lies on both sides of the loop, or off it)"));
+    }
+    let mut v = given.to_vec();
+    v.sort_unstable();
+    Ok(v)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -647,6 +678,36 @@ pub fn face_error(face: &[u32], predicted: &[Vec<DVec3>], truth: &[Vec<DVec3>]) 
     }
 }
 
+/// The ridge λ chosen by k-fold cross-validation over `params.ridge_lambdas` (relative to the
+/// mean squared marker displacement): every candidate's held-out boundary error, and the best.
+fn ridge_cross_validation(u: &DMatrix<f64>, v: &DMatrix<f64>, params: &TrainParams) -> Result<(Vec<CvPoint>, CvPoint)> {
+    let f = u.ncols();
+    let k = params.folds.min(f);
+    let scale = (u * u.transpose()).trace() / u.nrows() as f64;
+    // Per fold: the training part's U Uᵀ and U Vᵀ once, then every λ.
+    let mut sums = vec![(0.0, 0.0); params.ridge_lambdas.len()];
+    for fold in 0..k {
+        let tr: Vec<usize> = (0..f).filter(|&i| params.fold_layout.fold(i, k, f) != fold).collect();
+        let te: Vec<usize> = (0..f).filter(|&i| params.fold_layout.fold(i, k, f) == fold).collect();
+        let (utr, ute, vte) = (u.select_columns(&tr), u.select_columns(&te), v.select_columns(&te));
+        let (g, rhs) = (&utr * utr.transpose(), &utr * v.select_columns(&tr).transpose());
+        for (li, &rel) in params.ridge_lambdas.iter().enumerate() {
+            let b = ridge_solve(&g, &rhs, rel * scale)?;
+            let (ee, dd) = boundary_error(&(&b * &ute), &vte);
+            sums[li].0 += ee;
+            sums[li].1 += dd;
+        }
+    }
+    let cv: Vec<CvPoint> = params
+        .ridge_lambdas
+        .iter()
+        .zip(&sums)
+        .map(|(&rel, &(e, d))| CvPoint { lambda_rel: rel, lambda_abs: rel * scale, cv_relative: if d > 0.0 { e / d } else { 0.0 } })
+        .collect();
+    let best = cv.iter().min_by(|a, b| a.cv_relative.total_cmp(&b.cv_relative)).copied().ok_or_else(|| Error::numerical("markers", "no λ candidate"))?;
+    Ok((cv, best))
+}
+
 /// Trains a marker rig on example frames.
 ///
 /// `train_frames` and `test_frames` are displacement fields (frame − rest, one entry per rest
@@ -666,7 +727,7 @@ pub fn train(
     if regions.vertex_count != n {
         return Err(Error::input("regions", format!("built for {} vertices, the rest mesh has {n}", regions.vertex_count)));
     }
-    crate::io::check_markers(markers, rest, "markers")?;
+    check_markers(markers, rest, "markers")?;
     if markers.is_empty() {
         return Err(Error::input("markers", "no markers"));
     }
@@ -691,29 +752,7 @@ pub fn train(
 
     // Ridge with λ by k-fold CV.
     let f = train_frames.len();
-    let k = params.folds.min(f);
-    let scale = (&u * u.transpose()).trace() / u.nrows() as f64;
-    // Per fold: the training part's U Uᵀ and U Vᵀ once, then every λ.
-    let mut sums = vec![(0.0, 0.0); params.ridge_lambdas.len()];
-    for fold in 0..k {
-        let tr: Vec<usize> = (0..f).filter(|&i| params.fold_layout.fold(i, k, f) != fold).collect();
-        let te: Vec<usize> = (0..f).filter(|&i| params.fold_layout.fold(i, k, f) == fold).collect();
-        let (utr, ute, vte) = (u.select_columns(&tr), u.select_columns(&te), v.select_columns(&te));
-        let (g, rhs) = (&utr * utr.transpose(), &utr * v.select_columns(&tr).transpose());
-        for (li, &rel) in params.ridge_lambdas.iter().enumerate() {
-            let b = ridge_solve(&g, &rhs, rel * scale)?;
-            let (ee, dd) = boundary_error(&(&b * &ute), &vte);
-            sums[li].0 += ee;
-            sums[li].1 += dd;
-        }
-    }
-    let cv: Vec<CvPoint> = params
-        .ridge_lambdas
-        .iter()
-        .zip(&sums)
-        .map(|(&rel, &(e, d))| CvPoint { lambda_rel: rel, lambda_abs: rel * scale, cv_relative: if d > 0.0 { e / d } else { 0.0 } })
-        .collect();
-    let best = cv.iter().min_by(|a, b| a.cv_relative.total_cmp(&b.cv_relative)).copied().ok_or_else(|| Error::numerical("markers", "no λ candidate"))?;
+    let (cv, best) = ridge_cross_validation(&u, &v, params)?;
     let ridge = ridge_map(&u, &v, best.lambda_abs)?;
 
     let mut rig = Rig {
@@ -784,7 +823,7 @@ impl Animator {
         if rig.vertex_count != n {
             return Err(Error::input("rig", format!("trained on a rest mesh of {} vertices, this one has {n}", rig.vertex_count)));
         }
-        crate::io::check_markers(&rig.markers, rest, "rig")?;
+        check_markers(&rig.markers, rest, "rig")?;
         if regions.boundary != rig.boundary {
             return Err(Error::input("rig", "its boundary vertex list does not match its regions"));
         }

@@ -6,8 +6,8 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
 use crate::Aabb;
-pub use crate::bvh::morton_order;
-use crate::bvh::run_in_order;
+pub use crate::batch::morton_order;
+use crate::batch::run_in_order;
 
 /// An immutable k-d tree over a point set.
 pub struct PointTree {
@@ -45,7 +45,10 @@ impl PointTree {
     }
 
     /// Nearest point of every query, in parallel, order preserved. Large batches run in Morton
-    /// order of the queries internally (cache-friendly; the results are the same).
+    /// order of the queries internally (cache-friendly; the results are the same). Benchmarks
+    /// only (cargo feature `bench-api`): the pipeline keeps its order across ICP iterations
+    /// ([`PointTree::nearest_in_order`]).
+    #[cfg(any(test, feature = "bench-api"))]
     pub fn nearest_batch(&self, ps: &[DVec3]) -> Vec<Option<(u32, f64)>> {
         if ps.len() < 2048 {
             return ps.par_iter().with_min_len(256).map(|&p| self.nearest(p)).collect();
@@ -102,6 +105,36 @@ fn argmax(values: impl Iterator<Item = f64>) -> usize {
     best.0
 }
 
+/// An even spatial subset of about `max_points` of `points` (at most `max_points`): the first
+/// point (in index order) of every occupied cell of a cubic grid whose cell size is chosen so
+/// that the occupied cells number at most `max_points`. Deterministic; indices in increasing order.
+pub fn voxel_subsample(points: &[DVec3], max_points: usize) -> Vec<u32> {
+    if points.len() <= max_points {
+        return (0..points.len() as u32).collect();
+    }
+    let b = Aabb::from_points(points);
+    let diag = b.diagonal().max(f64::MIN_POSITIVE);
+    // Points on a surface: occupied cells grow like (extent / h)²; start there and correct.
+    let mut h = diag / (max_points.max(1) as f64).sqrt();
+    loop {
+        let mut seen = std::collections::HashSet::with_capacity(2 * max_points);
+        let mut keep = Vec::with_capacity(max_points);
+        for (i, p) in points.iter().enumerate() {
+            let c = ((*p - b.min) / h).floor();
+            if seen.insert((c.x as i64, c.y as i64, c.z as i64)) {
+                keep.push(i as u32);
+                if keep.len() > max_points {
+                    break;
+                }
+            }
+        }
+        if keep.len() <= max_points {
+            return keep;
+        }
+        h *= 1.15;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -155,35 +188,5 @@ mod tests {
         assert!(qs.iter().zip(&batch).all(|(q, b)| tree.nearest(*q) == *b));
         let rev: Vec<u32> = (0..qs.len() as u32).rev().collect();
         assert_eq!(tree.nearest_in_order(&qs, &rev), batch);
-    }
-}
-
-/// An even spatial subset of about `max_points` of `points` (at most `max_points`): the first
-/// point (in index order) of every occupied cell of a cubic grid whose cell size is chosen so
-/// that the occupied cells number at most `max_points`. Deterministic; indices in increasing order.
-pub fn voxel_subsample(points: &[DVec3], max_points: usize) -> Vec<u32> {
-    if points.len() <= max_points {
-        return (0..points.len() as u32).collect();
-    }
-    let b = Aabb::from_points(points);
-    let diag = b.diagonal().max(f64::MIN_POSITIVE);
-    // Points on a surface: occupied cells grow like (extent / h)²; start there and correct.
-    let mut h = diag / (max_points.max(1) as f64).sqrt();
-    loop {
-        let mut seen = std::collections::HashSet::with_capacity(2 * max_points);
-        let mut keep = Vec::with_capacity(max_points);
-        for (i, p) in points.iter().enumerate() {
-            let c = ((*p - b.min) / h).floor();
-            if seen.insert((c.x as i64, c.y as i64, c.z as i64)) {
-                keep.push(i as u32);
-                if keep.len() > max_points {
-                    break;
-                }
-            }
-        }
-        if keep.len() <= max_points {
-            return keep;
-        }
-        h *= 1.15;
     }
 }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use super::output::{self, RegisterInputs, RegisterReportFile, RunInfo, TextureImages};
-use super::{Limits, display, load_texture, read_mesh, read_register_params, read_shape_basis, read_source_landmarks, read_target_landmarks};
+use super::{Limits, display, load_texture, read_mesh, read_params, read_shape_basis, read_source_landmarks, read_target_landmarks};
 use crate::basis::ShapeBasis;
 use crate::job::{JobInputs, JobResult, PriorSection, TextureInput};
 use crate::landmarks::SourceLandmark;
@@ -128,7 +128,7 @@ pub fn read_job_inputs(files: &RegisterFiles, out: Option<&Path>) -> Result<JobI
         None => None,
     };
     let base: RegisterParams = match &files.config {
-        Some(p) => read_register_params(p)?,
+        Some(p) => read_params(p, RegisterParams::check)?,
         None => RegisterParams::default(),
     };
     let params = RegisterParams { mode: files.mode, ..base };
@@ -217,7 +217,7 @@ fn read_texture_input(source: &Mesh, src: &Path, target: &Mesh, tgt: &Path, t: &
 /// an error; a missing or unreadable image is one unless `allow_missing` (then the step is
 /// skipped, with the reason).
 pub fn prepare_texture(target: &Mesh, tgt: &Path, allow_missing: bool, fallback: impl FnOnce() -> Option<image::RgbaImage>) -> Result<TextureInput> {
-    TextureTarget::new(target, &display(tgt))?;
+    TextureTarget::check(target, &display(tgt))?;
     match target_texture(target, tgt) {
         Ok((image, name)) => Ok(TextureInput::Ready { image, name, fallback: fallback() }),
         Err((e, _)) if !allow_missing => Err(e),
