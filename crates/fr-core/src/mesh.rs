@@ -148,21 +148,8 @@ impl Mesh {
     /// [`Mesh::border_vertices`]) — of a face scan its crop, as opposed to the eye and mouth
     /// openings and the holes inside it. All false without a border.
     pub fn outer_border_vertices(&self) -> Vec<bool> {
-        let mut edges: Vec<(u32, u32)> =
-            self.triangles.iter().flat_map(|t| (0..3).map(move |k| (t[k].min(t[(k + 1) % 3]), t[k].max(t[(k + 1) % 3])))).collect();
-        edges.par_sort_unstable();
-        let mut border_edges = Vec::new();
-        let mut i = 0;
-        while i < edges.len() {
-            let mut j = i + 1;
-            while j < edges.len() && edges[j] == edges[i] {
-                j += 1;
-            }
-            if j - i != 2 {
-                border_edges.push(edges[i]);
-            }
-            i = j;
-        }
+        let edges = Edges::new(self.positions.len(), &self.triangles);
+        let border_edges: Vec<(u32, u32)> = edges.iter().filter(|e| e.faces.len() != 2).map(|e| (e.lo, e.hi)).collect();
         // Components of the border graph (union-find), each with its length.
         let mut parent: Vec<u32> = (0..self.positions.len() as u32).collect();
         fn root(parent: &mut [u32], mut v: u32) -> u32 {

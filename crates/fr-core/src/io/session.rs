@@ -180,10 +180,10 @@ pub fn expression_prior(src_basis: Option<&Path>, source: &Mesh, landmarks: &[So
 /// Tracking parameters: the `--config` file's (any subset of [`TrackParams`]' fields, checked,
 /// naming the file in errors), else the defaults.
 pub fn read_track_params(config: Option<&Path>) -> Result<TrackParams> {
-    let Some(p) = config else { return Ok(TrackParams::default()) };
-    let params: TrackParams = read_json(p)?;
-    params.check(&display(p))?;
-    Ok(params)
+    match config {
+        Some(p) => super::read_params(p, TrackParams::check),
+        None => Ok(TrackParams::default()),
+    }
 }
 
 /// An `fr register --out` folder of the neutral scan `scan`, reused: its registered.obj (the
