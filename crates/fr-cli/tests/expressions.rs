@@ -99,6 +99,13 @@ fn writes_every_output_and_leaves_out_the_scan_of_another_person() {
     assert_eq!(r["prior_modes"], 53);
     assert_eq!(r["prior_source"]["builtin"]["transfer"]["identity"], true);
     assert!(r["neutral_registration"]["registration"]["surface_error"]["median"].is_number());
+    // The neutral is fitted with the built-in prior's identity modes only (a neutral has no
+    // expression).
+    let nr = &r["neutral_registration"];
+    assert_eq!(nr["prior"]["used"], "builtin", "{}", nr["prior"]);
+    let modes: Vec<&str> = nr["registration"]["basis_fit"]["names"].as_array().unwrap().iter().map(|n| n.as_str().unwrap()).collect();
+    assert_eq!(modes.len(), 40);
+    assert!(modes.iter().all(|n| n.starts_with("identity_")), "{modes:?}");
     let scans = r["scans"].as_array().unwrap();
     assert_eq!(scans.len(), 3);
     for sc in &scans[..2] {
@@ -154,7 +161,8 @@ fn the_eyes_close_and_the_jaw_opens() {
     let (lips0, lips_jaw) = (gap(&zero, "ibug_62", "ibug_66"), gap(target("jaw_open"), "ibug_62", "ibug_66"));
     let eye_width = gap(&zero, "ibug_36", "ibug_39");
     eprintln!("eyelid gap {open:.3} → {closed:.3}; inner-lip gap {lips0:.3} → {lips_jaw:.3} (eye width {eye_width:.3})");
-    assert!(closed < 0.6 * open, "the eyes do not close: eyelid gap {open} → {closed}");
+    // Measured 23 % of the open gap (the lids' evidence along the eye openings is used).
+    assert!(closed < 0.35 * open, "the eyes do not close: eyelid gap {open} → {closed}");
     assert!(lips_jaw - lips0 > 0.3 * eye_width, "the jaw does not open: inner-lip gap {lips0} → {lips_jaw}");
     // Each expression stays where it belongs: closing the eyes leaves the mouth, opening the jaw the eyes.
     assert!((gap(target("eyes_closed"), "ibug_62", "ibug_66") - lips0).abs() < 0.1 * (lips_jaw - lips0));
