@@ -148,8 +148,9 @@ impl Mesh {
     /// [`Mesh::border_vertices`]) — of a face scan its crop, as opposed to the eye and mouth
     /// openings and the holes inside it. All false without a border.
     pub fn outer_border_vertices(&self) -> Vec<bool> {
-        let edges = Edges::new(self.positions.len(), &self.triangles);
-        let border_edges: Vec<(u32, u32)> = edges.iter().filter(|e| e.faces.len() != 2).map(|e| (e.lo, e.hi)).collect();
+        // Border edges: those with other than two triangle sides on them, by (lower, higher) vertex.
+        let border_edges: Vec<(u32, u32)> =
+            Edges::new(self.positions.len(), &self.triangles).iter().filter(|e| e.faces.len() != 2).map(|e| (e.lo, e.hi)).collect();
         // Components of the border graph (union-find), each with its length.
         let mut parent: Vec<u32> = (0..self.positions.len() as u32).collect();
         fn root(parent: &mut [u32], mut v: u32) -> u32 {
@@ -271,7 +272,7 @@ mod tests {
     fn the_outer_border_is_the_longest_border_loop() {
         let m = grid_with_hole();
         let (all, outer) = (m.border_vertices(), m.outer_border_vertices());
-        let on_edge = |v: usize| v % 7 == 0 || v % 7 == 6 || v / 7 == 0 || v / 7 == 6;
+        let on_edge = |v: usize| v.is_multiple_of(7) || v % 7 == 6 || v / 7 == 0 || v / 7 == 6;
         for v in 0..49 {
             assert_eq!(outer[v], on_edge(v), "vertex {v}");
             // The hole's 8 rim vertices are border vertices, not outer ones.

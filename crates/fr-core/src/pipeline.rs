@@ -18,6 +18,7 @@ use crate::correspondence::SurfaceTarget;
 use crate::icp::{self, Cloud, IcpParams, IcpTarget};
 use crate::landmarks::{self, LandmarkMatch, LandmarkSearchParams, SearchTarget, SourceLandmark, TargetLandmark};
 use crate::metrics::{self, ErrorStats};
+use crate::quality::{self, Quality, QualityInput};
 use crate::refine::{self, Anchor, RefineParams, RefineStage};
 use crate::spatial::PointTree;
 use crate::tps::Tps;
@@ -268,8 +269,9 @@ pub struct RegisterReport {
     pub timings: Vec<Timing>,
     /// What was skipped and why.
     pub skipped: Vec<Skipped>,
-    /// What the run could not decide or vouch for (e.g. an ambiguous automatic alignment), one
-    /// sentence each; the CLI prints them on stderr.
+    /// What the run could not decide or vouch for (e.g. an ambiguous automatic alignment, a
+    /// large filled share, a weak landmark: the alignment's then [`crate::quality`]'s), one
+    /// sentence each; the CLI prints them on stderr. The same list as the quality summary's.
     pub warnings: Vec<String>,
 }
 
@@ -286,6 +288,12 @@ pub struct Registration {
     pub landmark_tps: Tps,
     /// Per fitted vertex: face area?
     pub face_area: Vec<bool>,
+    /// Positions before the final projection: after the refinement's TPS stages, before its
+    /// surface passes (the seed positions in seed mode).
+    pub pre_projection: Vec<DVec3>,
+    /// How good the fit is: per-vertex provenance and confidence, the filled and rejected
+    /// regions, the headline (`quality.json`; its warnings are `report.warnings`).
+    pub quality: Quality,
     /// Everything measured.
     pub report: RegisterReport,
 }
@@ -369,6 +377,20 @@ impl PreparedTarget {
     /// The scan as the landmark search sees it.
     pub fn search_target(&self) -> SearchTarget<'_> {
         SearchTarget { tree: &self.search.tree, normals: &self.search.normals, border: &self.search.border, bvh: &self.bvh }
+    }
+
+    /// What the search subset leaves out, for the report (`None`: every vertex is searched).
+    fn search_note(&self, params: &RegisterParams) -> Option<Skipped> {
+        let s = self.search.subset.as_ref()?;
+        Some(Skipped {
+            stage: "search_points".into(),
+            reason: format!(
+                "the alignment and landmark ICPs used {} of the scan's {} vertices (an even spatial subset; max_search_points {})",
+                s.len(),
+                self.mesh.positions.len(),
+                params.max_search_points
+            ),
+        })
     }
 
     /// The scan as the ICPs see it.
@@ -465,18 +487,7 @@ pub fn register_prepared(
 ) -> Result<Registration> {
     let given = given_landmarks(input);
     let mut clock = Clock { timings: target.timings.clone(), t: Instant::now(), progress };
-    let mut skipped = Vec::new();
-    if let Some(s) = &target.search.subset {
-        skipped.push(Skipped {
-            stage: "search_points".into(),
-            reason: format!(
-                "the alignment and landmark ICPs used {} of the scan's {} vertices (an even spatial subset; max_search_points {})",
-                s.len(),
-                target.mesh.positions.len(),
-                params.max_search_points
-            ),
-        });
-    }
+    let mut skipped: Vec<Skipped> = target.search_note(params).into_iter().collect();
     clock.start("alignment");
     let alignment = initial_alignment(input, &given, target, params)?;
     clock.stop("alignment");
@@ -516,6 +527,17 @@ pub fn register_prepared(
     let err = target.surface_error(&last.positions, params.face_gate);
     clock.stop("metrics");
 
+    clock.start("quality");
+    let quality_input = QualityInput {
+        source: input.source,
+        fitted: &last.positions,
+        pre_projection: &last.pre_projection,
+        target: &target.surface(),
+        landmarks: &last.matches,
+    };
+    let quality = quality::assess(&quality_input, &params.refine, params.face_gate, &alignment.warnings);
+    clock.stop("quality");
+
     let source = input.source;
     let report = RegisterReport {
         version: crate::VERSION,
@@ -527,7 +549,7 @@ pub fn register_prepared(
         target_triangles: input.target.triangles.len(),
         cleaning: target.cleaning.clone(),
         target_diagonal: target.diagonal,
-        warnings: alignment.warnings.clone(),
+        warnings: quality.summary.warnings.clone(),
         alignment,
         earlier_passes: pass_reports,
         final_target_from_source: target_from_source,
@@ -548,6 +570,8 @@ pub fn register_prepared(
         target_landmarks: last.matches.into_iter().map(|m| m.fitted.unwrap_or(m.target)).collect(),
         landmark_tps: last.landmark_tps,
         face_area: err.face_area,
+        pre_projection: last.pre_projection,
+        quality,
         report,
     })
 }
@@ -603,6 +627,7 @@ struct PassResult {
     seed_positions: Vec<DVec3>,
     seed_error: metrics::SurfaceError,
     positions: Vec<DVec3>,
+    pre_projection: Vec<DVec3>,
     refine_stages: Vec<RefineStage>,
     refine_tps_error: Option<ErrorStats>,
     basis_fit: Option<BasisFit>,
@@ -656,10 +681,10 @@ impl PassContext<'_> {
         clock.stop("tps");
         let seed_error = self.target.surface_error(&seed_positions, params.face_gate);
 
-        let (positions, refine_stages, refine_tps_error) = match params.mode {
+        let (positions, pre_projection, refine_stages, refine_tps_error) = match params.mode {
             Mode::Seed => {
                 skipped.push(Skipped { stage: "refine".into(), reason: "mode seed: landmarks + TPS only".into() });
-                (seed_positions.clone(), Vec::new(), None)
+                (seed_positions.clone(), seed_positions.clone(), Vec::new(), None)
             }
             Mode::Refined => {
                 clock.start("refine");
@@ -667,10 +692,10 @@ impl PassContext<'_> {
                 let r = refine::refine(rest, &seed_positions, &anchors, &self.target.surface(), &params.refine, clock.progress)?;
                 clock.stop("refine");
                 let e = self.target.surface_error(&r.tps_positions, params.face_gate);
-                (r.positions, r.stages, Some(e.stats))
+                (r.positions, r.tps_positions, r.stages, Some(e.stats))
             }
         };
-        Ok(PassResult { matches, landmark_tps, seed_positions, seed_error, positions, refine_stages, refine_tps_error, basis_fit })
+        Ok(PassResult { matches, landmark_tps, seed_positions, seed_error, positions, pre_projection, refine_stages, refine_tps_error, basis_fit })
     }
 
     /// The shape-basis fit from the landmark matches: the fitted rest shape, and the matches
