@@ -56,7 +56,7 @@ fn a_corrupt_scan_is_recorded_and_the_other_jobs_finish_then_a_rerun_skips_them(
     let tgt = assets().join("lee_perry_smith/lee_perry_smith.obj");
     let o = fr(&["register", "--quiet", "--src", s(&src), "--tgt", s(&tgt), "--src-landmarks", s(&lm), "--out", s(&single)]);
     assert!(o.status.success());
-    for f in ["registered.obj", "registered.glb", "landmarks_target.json"] {
+    for f in ["registered.obj", "registered.glb", "landmarks_target.json", "quality.json"] {
         assert!(std::fs::read(out.join("j0").join(f)).unwrap() == std::fs::read(single.join(f)).unwrap(), "{f} differs from fr register's");
     }
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("j0/report.json")).unwrap()).unwrap();
@@ -125,7 +125,7 @@ fn ctrl_c_leaves_finished_jobs_intact_and_a_rerun_runs_only_the_unfinished_ones(
     assert!(finished.len() >= 2 && finished.len() < n, "interrupted mid-run: {finished:?}");
     for id in &finished {
         let d = out.join(id);
-        for f in ["registered.obj", "registered.glb", "landmarks_target.json", "report.json"] {
+        for f in ["registered.obj", "registered.glb", "landmarks_target.json", "quality.json", "report.json"] {
             assert!(d.join(f).is_file(), "{id}/{f} missing after Ctrl-C");
         }
     }

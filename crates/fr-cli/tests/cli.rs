@@ -38,7 +38,7 @@ fn register_writes_every_output_and_a_complete_report() {
     let (src, lm) = ict();
     let o = fr(&["register", "--src", s(&src), "--src-landmarks", s(&lm), "--tgt", s(&small_target()), "--out", s(&out)]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    for f in ["registered.obj", "registered.glb", "landmarks_target.json", "report.json"] {
+    for f in ["registered.obj", "registered.glb", "landmarks_target.json", "quality.json", "report.json"] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
     let leftovers: Vec<_> = std::fs::read_dir(&out).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains("tmp")).collect();
@@ -94,7 +94,7 @@ fn same_inputs_give_identical_outputs_on_any_thread_count() {
             .unwrap();
         assert!(r.status.success());
     }
-    for f in ["registered.obj", "registered.glb", "landmarks_target.json"] {
+    for f in ["registered.obj", "registered.glb", "landmarks_target.json", "quality.json"] {
         assert_eq!(std::fs::read(d.join("a").join(f)).unwrap(), std::fs::read(d.join("b").join(f)).unwrap(), "{f} differs between runs");
     }
 }

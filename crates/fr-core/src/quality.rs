@@ -463,9 +463,14 @@ fn edge_distances(source: &Mesh, provenance: &[Provenance], src_diag: f64) -> Ve
 /// Shortest path length (over mesh edges, rest frame) from any `seed` vertex, `None` when none
 /// is reachable. Ties are resolved by vertex index, so the result does not depend on threads.
 fn dijkstra(source: &Mesh, nb: &[Vec<u32>], seed: &[bool]) -> Vec<Option<f64>> {
-    #[derive(PartialEq, PartialOrd)]
+    #[derive(PartialEq)]
     struct Key(f64);
     impl Eq for Key {}
+    impl PartialOrd for Key {
+        fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+            Some(self.cmp(o))
+        }
+    }
     impl Ord for Key {
         fn cmp(&self, o: &Self) -> std::cmp::Ordering {
             self.0.total_cmp(&o.0)
@@ -543,7 +548,7 @@ fn regions(source: &Mesh, v: &VertexQuality) -> Regions {
             mean_confidence: members.iter().map(|&i| v.confidence[i]).sum::<f64>() / members.len() as f64,
         });
     }
-    pieces.sort_by(|a, b| b.vertices.cmp(&a.vertices));
+    pieces.sort_by_key(|r| std::cmp::Reverse(r.vertices));
     Regions { counts, pieces }
 }
 
