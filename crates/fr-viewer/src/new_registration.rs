@@ -19,6 +19,7 @@ use std::time::Instant;
 
 use fr_core::io::job::{self, RegisterFiles};
 use fr_core::io::output::{self, RunInfo};
+use fr_core::io::same_file;
 use fr_core::pipeline::Mode;
 
 /// Files `fr register` writes into its `--out` folder (report.json last: a folder is only a
@@ -136,12 +137,6 @@ pub fn default_out(target: &Path) -> PathBuf {
     }
 }
 
-fn same_file(a: &Path, b: &Path) -> bool {
-    match (a.canonicalize(), b.canonicalize()) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => a == b,
-    }
-}
 
 impl NewRegistration {
     /// Assigns roles to dropped files and fills the fields they name (the others keep their
