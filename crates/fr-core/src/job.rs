@@ -218,5 +218,13 @@ pub fn run(inputs: &JobInputs, progress: Option<Progress>) -> Result<JobResult> 
             (Some(s), Some(synth))
         }
     };
-    Ok(JobResult { registration, texture, images, register_seconds, texture_seconds: t_tex.elapsed().as_secs_f64(), prior: inputs.prior.clone(), confidence_colors: inputs.confidence_colors })
+    Ok(JobResult {
+        registration,
+        texture,
+        images,
+        register_seconds,
+        texture_seconds: t_tex.elapsed().as_secs_f64(),
+        prior: inputs.prior.clone(),
+        confidence_colors: inputs.confidence_colors,
+    })
 }

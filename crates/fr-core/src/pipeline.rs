@@ -523,10 +523,7 @@ pub fn register_prepared(
     clock.start("metrics");
     let err = target.surface_error(&last.positions, params.face_gate);
     clock.stop("metrics");
-    clock.start("quality");
-    let at = QualityInput { source: input.source, fitted: &last.positions, pre_projection: &last.pre_projection, target: &target.surface(), landmarks: &last.matches };
-    let quality = quality::assess(&at, &params.refine, params.face_gate, &alignment.warnings);
-    clock.stop("quality");
+    let quality = assess_quality(input, &last, target, params, &alignment.warnings, &mut clock);
 
     let source = input.source;
     let report = RegisterReport {
@@ -564,6 +561,29 @@ pub fn register_prepared(
         quality,
         report,
     })
+}
+
+/// The fit's quality ([`crate::quality`]) from the last pass, the registration's own
+/// `warnings` first.
+fn assess_quality(
+    input: &RegisterInput,
+    last: &PassResult,
+    target: &PreparedTarget,
+    params: &RegisterParams,
+    warnings: &[String],
+    clock: &mut Clock,
+) -> Quality {
+    clock.start("quality");
+    let at = QualityInput {
+        source: input.source,
+        fitted: &last.positions,
+        pre_projection: &last.pre_projection,
+        target: &target.surface(),
+        landmarks: &last.matches,
+    };
+    let quality = quality::assess(&at, &params.refine, params.face_gate, warnings);
+    clock.stop("quality");
+    quality
 }
 
 /// The initial alignment: automatic (checked), or from the given target landmarks then ICP.

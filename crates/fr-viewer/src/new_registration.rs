@@ -137,7 +137,6 @@ pub fn default_out(target: &Path) -> PathBuf {
     }
 }
 
-
 impl NewRegistration {
     /// Assigns roles to dropped files and fills the fields they name (the others keep their
     /// values). Nothing changes on an error (a file of no role, two files for one role, a mesh

@@ -217,7 +217,9 @@ pub fn read_quality(dir: &Path, vertices: usize) -> Result<Option<QualityFile>> 
     let provenance = list("provenance")?
         .iter()
         .enumerate()
-        .map(|(i, p)| p.as_str().and_then(Provenance::from_name).ok_or_else(|| bad(format!("provenance {i} is {p}, not \"fitted\", \"filled\" or \"rejected\""))))
+        .map(|(i, p)| {
+            p.as_str().and_then(Provenance::from_name).ok_or_else(|| bad(format!("provenance {i} is {p}, not \"fitted\", \"filled\" or \"rejected\"")))
+        })
         .collect::<Result<Vec<_>>>()?;
     let confidence = list("confidence")?
         .iter()
