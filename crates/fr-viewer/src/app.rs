@@ -315,10 +315,10 @@ impl ViewerApp {
         ui.checkbox(&mut self.auto_refine, "Re-run the refinement after each edit");
         match &scene.refine_job {
             Some(job) => {
-                let stage = job.stage.lock().map(|s| s.clone()).unwrap_or_default();
+                let stage = job.worker.stage();
                 ui.horizontal(|ui| {
                     ui.spinner();
-                    ui.label(format!("Refining: {stage} ({:.1} s)", job.started.elapsed().as_secs_f64()));
+                    ui.label(format!("Refining: {stage} ({:.1} s)", job.worker.started.elapsed().as_secs_f64()));
                 });
             }
             None => match &scene.refine_outcome {
@@ -636,10 +636,10 @@ impl ViewerApp {
     /// Collects a finished new registration: opens its folder, or shows why it failed.
     fn poll_registration(&mut self, ctx: &egui::Context) {
         let Some(job) = &self.register_job else { return };
-        match job.try_result() {
+        match job.worker.try_result() {
             None => ctx.request_repaint_after(std::time::Duration::from_millis(50)),
             Some(r) => {
-                let secs = job.started.elapsed().as_secs_f64();
+                let secs = job.worker.started.elapsed().as_secs_f64();
                 self.register_job = None;
                 match r {
                     Ok(dir) => {
@@ -714,7 +714,7 @@ impl ViewerApp {
             if let Some(job) = &self.register_job {
                 ui.horizontal(|ui| {
                     ui.spinner();
-                    ui.label(format!("Registering: {} ({:.1} s)", job.stage(), job.started.elapsed().as_secs_f64()));
+                    ui.label(format!("Registering: {} ({:.1} s)", job.worker.stage(), job.worker.started.elapsed().as_secs_f64()));
                 });
             }
         });

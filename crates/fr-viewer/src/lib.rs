@@ -7,6 +7,7 @@
 //! - [`quality`]: the registration's per-vertex provenance and confidence (`quality.json`);
 //! - [`animation`]: playback of a retargeted animation GLB;
 //! - [`new_registration`]: a new registration from loose source / target / landmark files;
+//! - [`worker`]: long work (a registration, a refinement re-run) in a worker thread;
 //! - [`app`]: the eframe app (side panel + 3-D view).
 //!
 //! Loading errors are shown in the window, never panics.
@@ -19,6 +20,7 @@ pub mod new_registration;
 pub mod quality;
 pub mod render;
 pub mod scene;
+pub mod worker;
 
 pub use app::ViewerApp;
 pub use scene::Scene;

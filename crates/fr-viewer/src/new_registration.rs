@@ -13,14 +13,14 @@
 //! is denser). The panel shows the choice and why; "Swap" changes it before running.
 
 use std::path::{Path, PathBuf};
-use std::sync::mpsc::{Receiver, TryRecvError};
-use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use fr_core::io::job::{self, RegisterFiles};
 use fr_core::io::output::{self, RunInfo};
 use fr_core::io::same_file;
 use fr_core::pipeline::Mode;
+
+use crate::worker::Worker;
 
 /// Files `fr register` writes into its `--out` folder (report.json last: a folder is only a
 /// registration once the report is there): `fr_core::io::output`'s.
@@ -307,45 +307,15 @@ pub fn run(r: &Request, progress: fr_core::Progress) -> Result<PathBuf, String> 
 pub struct RegisterJob {
     /// What it runs.
     pub request: Request,
-    /// When it started.
-    pub started: Instant,
-    /// Stage the pipeline last reported.
-    pub stage: Arc<Mutex<String>>,
-    rx: Receiver<Result<PathBuf, String>>,
+    /// The worker running it.
+    pub worker: Worker<PathBuf>,
 }
 
 impl RegisterJob {
     /// Starts [`run`] in a worker thread.
     pub fn start(request: Request) -> Result<RegisterJob, String> {
-        let stage = Arc::new(Mutex::new("reading the inputs".to_string()));
-        let (tx, rx) = std::sync::mpsc::channel();
-        let (st, r) = (stage.clone(), request.clone());
-        std::thread::Builder::new()
-            .name("fr-viewer register".into())
-            .spawn(move || {
-                let progress = move |s: &str, done: u64, total: u64| {
-                    if let Ok(mut g) = st.lock() {
-                        *g = if done < total { format!("{s}…") } else { format!("{s} done") };
-                    }
-                };
-                let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run(&r, &progress)));
-                let _ = tx.send(res.unwrap_or_else(|_| Err("the registration panicked".to_string())));
-            })
-            .map_err(|e| format!("cannot start the registration thread: {e}"))?;
-        Ok(RegisterJob { request, started: Instant::now(), stage, rx })
-    }
-
-    /// The result when finished (`None`: still running).
-    pub fn try_result(&self) -> Option<Result<PathBuf, String>> {
-        match self.rx.try_recv() {
-            Ok(r) => Some(r),
-            Err(TryRecvError::Empty) => None,
-            Err(TryRecvError::Disconnected) => Some(Err("the registration thread ended without a result".into())),
-        }
-    }
-
-    /// The stage shown with the spinner.
-    pub fn stage(&self) -> String {
-        self.stage.lock().map(|s| s.clone()).unwrap_or_default()
+        let r = request.clone();
+        let worker = Worker::start("registration", "reading the inputs", move |progress| run(&r, progress))?;
+        Ok(RegisterJob { request, worker })
     }
 }

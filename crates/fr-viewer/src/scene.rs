@@ -6,9 +6,8 @@
 //! panics on input.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::sync::mpsc::{Receiver, TryRecvError};
-use std::sync::{Arc, Mutex};
-use std::time::Instant;
 
 use fr_core::Mesh;
 use fr_core::bvh::Bvh;
@@ -21,6 +20,7 @@ use serde_json::Value;
 use crate::animation::Animation;
 use crate::heatmap::Heatmap;
 use crate::quality::VertexQuality;
+use crate::worker::Worker;
 
 /// The three meshes of a registration.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -304,11 +304,8 @@ pub const CORRECTED_NAME: &str = "landmarks_corrected.json";
 pub struct RefineJob {
     /// The landmark state it runs for ([`Scene::landmarks_version`] when started).
     pub landmarks_version: u64,
-    /// When it started.
-    pub started: Instant,
-    /// Stage the pipeline last reported (`alignment…`, `refine done`, …).
-    pub stage: Arc<Mutex<String>>,
-    rx: Receiver<Result<fr_core::pipeline::Registration, String>>,
+    /// The worker running it (its stage: `alignment…`, `refine done`, …).
+    pub worker: Worker<fr_core::pipeline::Registration>,
 }
 
 /// How the last refinement re-run ended.
@@ -751,30 +748,12 @@ impl Scene {
             target: self.files.target.display().to_string(),
             target_landmarks: Some("landmarks edited in fr-viewer".into()),
         };
-        let stage = Arc::new(Mutex::new("starting".to_string()));
-        let (tx, rx) = std::sync::mpsc::channel();
-        let st = stage.clone();
-        std::thread::Builder::new()
-            .name("fr-viewer refine".into())
-            .spawn(move || {
-                let progress = move |s: &str, done: u64, total: u64| {
-                    if let Ok(mut g) = st.lock() {
-                        *g = if done < total { format!("{s}…") } else { format!("{s} done") };
-                    }
-                };
-                let input = RegisterInput { source: &source, source_landmarks: &sl, target: &target, target_landmarks: Some(&tl), names };
-                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    let basis = fr_core::io::job::default_basis(params.mode, &source, &sl)?;
-                    fr_core::pipeline::register_with_basis(&input, (!basis.is_empty()).then_some(&basis), &params, Some(&progress))
-                }));
-                let r = match r {
-                    Ok(r) => r.map_err(|e| e.to_string()),
-                    Err(_) => Err("the refinement panicked".to_string()),
-                };
-                let _ = tx.send(r);
-            })
-            .map_err(|e| format!("cannot start the refinement thread: {e}"))?;
-        self.refine_job = Some(RefineJob { landmarks_version: self.landmarks_version, started: Instant::now(), stage, rx });
+        let worker = Worker::start("refinement", "starting", move |progress| {
+            let input = RegisterInput { source: &source, source_landmarks: &sl, target: &target, target_landmarks: Some(&tl), names };
+            let basis = fr_core::io::job::default_basis(params.mode, &source, &sl).map_err(|e| e.to_string())?;
+            fr_core::pipeline::register_with_basis(&input, (!basis.is_empty()).then_some(&basis), &params, Some(progress)).map_err(|e| e.to_string())
+        })?;
+        self.refine_job = Some(RefineJob { landmarks_version: self.landmarks_version, worker });
         Ok(())
     }
 
@@ -808,17 +787,10 @@ impl Scene {
     pub fn poll(&mut self) -> bool {
         let mut busy = false;
         if let Some(job) = &self.refine_job {
-            match job.rx.try_recv() {
-                Ok(r) => {
-                    let job = self.refine_job.take().expect("checked");
-                    self.finish_refinement(job, r);
-                    busy = true;
-                }
-                Err(TryRecvError::Empty) => busy = true,
-                Err(TryRecvError::Disconnected) => {
-                    self.refine_job = None;
-                    self.refine_outcome = Some(RefineOutcome::Failed("the refinement thread ended without a result".into()));
-                }
+            busy = true;
+            if let Some(r) = job.worker.try_result() {
+                let job = self.refine_job.take().expect("checked");
+                self.finish_refinement(job, r);
             }
         }
         if let Some((_, rx)) = &self.heat_job {
@@ -874,7 +846,7 @@ impl Scene {
                 return;
             }
         };
-        let seconds = job.started.elapsed().as_secs_f64();
+        let seconds = job.worker.started.elapsed().as_secs_f64();
         let report = serde_json::to_value(&reg.report).unwrap_or(Value::Null);
         self.figures = ReportFigures::from_report(&serde_json::json!({"registration": report, "total_seconds": seconds}));
         self.refine_outcome = Some(RefineOutcome::Done { seconds, median_rel: reg.report.surface_error.median });
