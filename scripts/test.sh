@@ -5,8 +5,8 @@
 #     (FR_REQUIRE_GPU_TESTS=1), never skip;
 #   - the Khronos glTF validator (npm), so the tests check every GLB fr writes;
 # then `cargo clippy --workspace --all-targets -- -D warnings` (lints are errors),
-# `cargo test --workspace`, then the Python package (crates/fr-py) built once into a venv
-# under target/ (with pytest, numpy and Ray 2.60) and its pytest tests.
+# `cargo test --workspace`, then the Python package (crates/fr-py, dev profile) built once into
+# a venv under target/ (with pytest, numpy and Ray 2.60) and its pytest tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -53,5 +53,7 @@ fi
 venv="$PWD/target/py-venv"
 [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
 "$venv/bin/python" -m pip install -q --disable-pip-version-check pytest numpy "ray==2.60.0"
-CARGO_TARGET_DIR="$PWD/target" "$venv/bin/python" -m pip install -q --disable-pip-version-check ./crates/fr-py
+# The dev profile (the workspace's settings, mirrored in crates/fr-py/Cargo.toml) reuses much of
+# what `cargo test` just compiled into target/; users' `pip install ./crates/fr-py` builds release.
+MATURIN_PEP517_ARGS="--profile dev" CARGO_TARGET_DIR="$PWD/target" "$venv/bin/python" -m pip install -q --disable-pip-version-check ./crates/fr-py
 FR_BIN="$PWD/target/debug/fr" "$venv/bin/python" -m pytest -q crates/fr-py/tests
