@@ -14,8 +14,8 @@
 //!   few of them: the rest of the squeezed part stays uncovered.
 //!
 //! **Provenance.**
-//! - `filled`: not covered (a hole, a crop, outside the scan): the position comes from the TPS
-//!   and the prior;
+//! - `filled`: not covered (a hole, a crop, outside the scan), or covered only where the fill
+//!   put it (below): the position comes from the TPS and the prior;
 //! - `fitted`: covered, and its pair in the refinement's projection gates
 //!   ([`crate::correspondence::pair`] at the final position, the gate
 //!   `projection_max_distance` × D, normals within `max_normal_angle`, not on a triangle that
@@ -23,13 +23,22 @@
 //! - `rejected`: covered, but the pair is refused: no scan point within the gate (an outlier
 //!   the fit did not pin), a normal that disagrees, or the scan's border.
 //!
-//! A refused vertex's position is the fill's, not the data's: where a fit slid a part of the
-//! face without data onto the scan's edge, that position lies on the scan although the vertex
-//! does not. So a vertex refused in the first round is checked again (fit → scan) at the
-//! position its fitted neighbourhood predicts: the similarity (Umeyama) that maps the rest
-//! positions of its [`NEIGHBOURHOOD`] nearest fitted vertices (rest frame) onto their fitted
-//! positions, applied to its own rest position; beyond `K·ℓ` of every scan vertex there, it is
-//! `filled`.
+//! A refused vertex's position is the fill's, not the data's, and so is, near the edge of the
+//! fitted region, the position of a vertex whose pair was accepted: where a fit slid a part of
+//! the face without data onto the scan's edge, that position lies on the scan although the
+//! vertex does not, and the fitted vertices beside it slid with it (the slide is along the
+//! surface and keeps its lengths, so neither the pair nor the squeeze tells). So every covered
+//! vertex is checked again (fit → scan) at the position that the data farther in predicts: the
+//! similarity (Umeyama) that maps the rest positions of its [`NEIGHBOURHOOD`] nearest *anchored*
+//! vertices (rest frame) onto their fitted positions, applied to its own rest position `pᵢ`.
+//! It is `filled` when `pᵢ` lies beyond `K·ℓ` of every scan vertex and the nearest one is on
+//! the scan's border: `pᵢ` is then off the scan's edge (over a crop or a hole). A `pᵢ` off the
+//! scan but nearest to its interior is a shape the similarity does not follow (an ear, a lip),
+//! not missing data, and changes nothing. A vertex is anchored when it is fitted and
+//! lies at least `2·K·ℓ` inside the fitted region (`s ·` its rest-frame geodesic distance to the
+//! nearest vertex that is not fitted): the scan samples that vouch for it (within `K·ℓ`) are
+//! then none of those that vouch for the region's edge (within `K·ℓ` of it), so an edge that
+//! slid onto the scan's border does not carry its anchors along.
 //!
 //! **Confidence** `cᵢ ∈ [0, 1]` turns an uncertainty `σᵢ` of the vertex's correspondence (a
 //! length, relative to D) into `cᵢ = 1 / (1 + (σᵢ / σ₀)²)`, `σ₀ = g_p / 4` (`g_p` the projection
@@ -257,8 +266,8 @@ pub struct Quality {
 /// triangles are irregular (edges up to about 1.5× the median), so 1.6 edges. (The shared
 /// cases define their covered vertices the same way: within 1.6 median edges of a scan vertex.)
 pub const COVERAGE_REACH: f64 = 1.6;
-/// Fitted vertices whose rest→fitted similarity predicts where a refused vertex belongs
-/// (module docs): about four vertex rings around it.
+/// Anchored vertices whose rest→fitted similarity predicts where a covered vertex belongs
+/// (module docs): about four vertex rings.
 pub const NEIGHBOURHOOD: usize = 60;
 /// Smallest piece listed in [`Regions::pieces`], as a share of the source's vertices.
 pub const MIN_REGION_SHARE: f64 = 0.005;
@@ -324,6 +333,7 @@ fn classify(input: &QualityInput, rp: &RefineParams, diag: f64) -> (Vec<Provenan
         used[v as usize] = true;
     }
     let samples: Vec<DVec3> = t.mesh.positions.iter().zip(&used).filter(|&(_, &u)| u).map(|(&p, _)| p).collect();
+    let sample_border: Vec<bool> = t.border.iter().zip(&used).filter(|&(_, &u)| u).map(|(&b, _)| b).collect();
     // Every scan vertex near the fitted surface, with its closest point there.
     let fitted_bvh = Bvh::new(x, &source.triangles);
     let near = fitted_bvh.closest_points(&t.mesh.positions, rp.max_distance.max(rp.projection_max_distance) * diag);
@@ -359,7 +369,7 @@ fn classify(input: &QualityInput, rp: &RefineParams, diag: f64) -> (Vec<Provenan
             }
         })
         .collect();
-    (predicted_filled(source, x, provenance, &scan_tree, reach), spacing)
+    (predicted_filled(source, x, provenance, (&scan_tree, &sample_border), reach), spacing)
 }
 
 /// ℓ of the module docs (target units): the median edge length of the scan triangles whose
@@ -384,28 +394,39 @@ fn scan_spacing(scan: &Mesh, near: &[Option<crate::bvh::ClosestPoint>], gate_abs
     median(&mut l)
 }
 
-/// The refused vertices whose fitted neighbourhood puts them beyond `reach` of every scan
-/// vertex become `filled` (module docs).
-fn predicted_filled(source: &Mesh, x: &[DVec3], mut provenance: Vec<Provenance>, scan_tree: &PointTree, reach: f64) -> Vec<Provenance> {
-    let fitted: Vec<u32> = (0..x.len() as u32).filter(|&i| provenance[i as usize] == Provenance::Fitted).collect();
-    if fitted.len() < 4 {
+/// The covered vertices whose anchored neighbourhood puts them beyond `reach` of every scan
+/// sample, off the scan's border (`on_border`: per sample of `scan_tree`), become `filled`
+/// (module docs).
+fn predicted_filled(source: &Mesh, x: &[DVec3], mut provenance: Vec<Provenance>, (scan_tree, on_border): (&PointTree, &[bool]), reach: f64) -> Vec<Provenance> {
+    let anchored = anchored(source, x, &provenance, 2.0 * reach);
+    if anchored.len() < 4 {
         return provenance;
     }
-    let rest_tree = PointTree::new(&fitted.iter().map(|&i| source.positions[i as usize]).collect::<Vec<_>>());
+    let rest_tree = PointTree::new(&anchored.iter().map(|&i| source.positions[i as usize]).collect::<Vec<_>>());
     let filled: Vec<usize> = (0..x.len())
         .into_par_iter()
-        .filter(|&i| provenance[i] == Provenance::Rejected)
+        .filter(|&i| provenance[i] != Provenance::Filled)
         .filter(|&i| {
             let near = rest_tree.nearest_n(source.positions[i], NEIGHBOURHOOD);
-            let (from, to): (Vec<DVec3>, Vec<DVec3>) = near.iter().map(|&(k, _)| fitted[k as usize] as usize).map(|v| (source.positions[v], x[v])).unzip();
+            let (from, to): (Vec<DVec3>, Vec<DVec3>) = near.iter().map(|&(k, _)| anchored[k as usize] as usize).map(|v| (source.positions[v], x[v])).unzip();
             let Ok(sim) = crate::rigid::umeyama(&from, &to, None) else { return false };
-            scan_tree.nearest(sim.apply(source.positions[i])).is_some_and(|(_, d2)| d2.sqrt() > reach)
+            scan_tree.nearest(sim.apply(source.positions[i])).is_some_and(|(k, d2)| d2.sqrt() > reach && on_border[k as usize])
         })
         .collect();
     for i in filled {
         provenance[i] = Provenance::Filled;
     }
     provenance
+}
+
+/// The anchored vertices (module docs): fitted, and at least `depth_abs` (target units: rest
+/// geodesic distance × `s`) from every vertex that is not; all fitted ones when none is not.
+fn anchored(source: &Mesh, x: &[DVec3], provenance: &[Provenance], depth_abs: f64) -> Vec<u32> {
+    let nb = source.vertex_neighbors();
+    let not_fitted: Vec<bool> = provenance.iter().map(|&p| p != Provenance::Fitted).collect();
+    let depth = dijkstra(source, &nb, &not_fitted);
+    let rest_depth = depth_abs / edge_stretch(source, x);
+    (0..x.len() as u32).filter(|&i| provenance[i as usize] == Provenance::Fitted && depth[i as usize].is_none_or(|d| d >= rest_depth)).collect()
 }
 
 /// `s` of the module docs: the median ratio of fitted to rest edge length over the source's
@@ -755,7 +776,7 @@ mod tests {
         // The scan ends at x = 0.6 (its vertices beyond are unused); the fit squeezed the
         // source's x > 0.5 into [0.5, 0.625], so every vertex lies within reach of a scan
         // vertex. Those it put on the scan's border (x ≥ 0.85, pairs refused) are filled where
-        // their fitted neighbourhood puts them.
+        // their anchored neighbourhood puts them.
         let target = grid(81, -1.0, 1.0, |x, _| x < 0.6);
         let source = grid(41, -1.0, 1.0, |_, _| true);
         let bvh = Bvh::from_mesh(&target);
@@ -778,6 +799,35 @@ mod tests {
             }
         }
         assert!(q.summary.warnings.iter().any(|w| w.contains("was filled: the scan is cropped at the +x side")), "{:?}", q.summary.warnings);
+    }
+
+    #[test]
+    fn a_band_squeezed_onto_the_crop_with_the_fitted_edge_beside_it_is_filled() {
+        // The scan ends at x = 0.6; the fit squeezed the source's x > 0.4 to a quarter, into
+        // [0.4, 0.55]: every vertex lies on the scan, clear of its border triangles, so every
+        // pair is accepted, and the fitted vertices next to the band were squeezed with it (the
+        // nearest fitted vertices put the band on the scan too). The anchored ones (deeper
+        // than 2·K·ℓ into the fitted region) were not: every vertex beyond the crop by more
+        // than K·ℓ (x ≥ 0.65) is filled.
+        let target = grid(81, -1.0, 1.0, |x, _| x < 0.6);
+        let source = grid(41, -1.0, 1.0, |_, _| true);
+        let bvh = Bvh::from_mesh(&target);
+        let (face_normals, border) = (target.face_normals(), target.border_vertices());
+        let rt = SurfaceTarget { mesh: &target, bvh: &bvh, face_normals: &face_normals, border: &border };
+        let squeeze = |p: DVec3| if p.x > 0.4 { DVec3::new(0.4 + 0.25 * (p.x - 0.4), p.y, 0.0) } else { p };
+        let fitted: Vec<DVec3> = source.positions.iter().map(|&p| squeeze(p)).collect();
+        let input = QualityInput { source: &source, fitted: &fitted, pre_projection: &fitted, target: &rt, landmarks: &[] };
+        let q = assess(&input, &RefineParams::default(), 0.02, &[]);
+        let reach = COVERAGE_REACH * q.summary.scan_spacing * target.bounds().diagonal();
+        assert!(0.6 + reach < 0.65, "reach {reach}");
+        for (i, p) in source.positions.iter().enumerate() {
+            let k = q.vertices.provenance[i];
+            if p.x >= 0.65 {
+                assert_eq!(k, Provenance::Filled, "({}, {})", p.x, p.y);
+            } else if p.x.abs() <= 0.35 && p.y.abs() <= 0.9 {
+                assert_eq!(k, Provenance::Fitted, "({}, {})", p.x, p.y);
+            }
+        }
     }
 
     #[test]
