@@ -11,9 +11,11 @@
 //!    faces do; the skin's slide along the surface comes with them). Without a prior this stage
 //!    is the smooth free field of stage 3.
 //! 2. **gains**: each blendshape that stage 1 activated is reshaped by a smooth gain field,
-//!    D = Σₖ Σₘ cₖ (1 + gₖₘ) φₖₘ Bₖ with φₖₘ a partition of unity over `gain_centres`
-//!    farthest-point centres on the mode's own support: this person's version of the expression
-//!    (stronger here, weaker there); the weak modes of stage 1 are dropped.
+//!    D = Σₖ Σₘ cₖ (1 + gₖₘ) φₖₘ Bₖ with φₖₘ a partition of unity over Mₖ farthest-point centres
+//!    on the mode's own support Ωₖ, Mₖ = min(`gain_centres`, ⌈area(Ωₖ) / h²⌉), h =
+//!    `gain_spacing` × the face's diagonal (a small support, an eyelid, gets few fields): this
+//!    person's version of the expression (stronger here, weaker there); the weak modes of stage 1
+//!    are dropped.
 //! 3. **residual** (`residual_centres` > 0): a free smooth field Σₘ φₘ aₘ (aₘ ∈ ℝ³) for what no
 //!    blendshape shows.
 //!
@@ -124,8 +126,18 @@ pub struct TrackParams {
     /// does not give (not [`StageParams`]' own).
     #[serde(deserialize_with = "local_stage")]
     pub local: StageParams,
-    /// Centres of each active mode's gain field (stage 2). Default 10; 0 turns the stage off.
+    /// Centres of each active mode's gain field (stage 2), at most. Default 10; 0 turns the
+    /// stage off.
     pub gain_centres: usize,
+    /// The gain fields' finest spacing h, relative to the diagonal of the face (the fitted
+    /// neutral's vertices on the neutral scan): a mode whose support has area A gets
+    /// ⌈A / h²⌉ centres when that is fewer than `gain_centres`. Default 0.07 (about 2.5 cm on
+    /// an adult face, a little less than an eye's width): a person's version of a blendshape is
+    /// smooth at the scale of a facial feature. Finer, on a small support, the gains fit the
+    /// few pairs there: an eyelid is about 1 % of the face's area (some 16 of 1500 samples), and
+    /// with 10 gain fields on it session_000's eyes_closed was fitted 24.7 % off, with 2
+    /// 22.4 %; the large supports (jaw, lips, cheeks, brows) keep their 10.
+    pub gain_spacing: f64,
     /// Stage 2 reshapes the prior modes whose displacement (mean over the vertices) is at least
     /// this fraction of the largest mode's. Default 0.05.
     pub active_fraction: f64,
@@ -159,6 +171,7 @@ impl Default for TrackParams {
             prior: StageParams::default(),
             local: StageParams { initial_regularization: 0.03, regularization: 0.03, ..Default::default() },
             gain_centres: 10,
+            gain_spacing: 0.07,
             active_fraction: 0.05,
             max_active_modes: 6,
             residual_centres: 0,
@@ -207,9 +220,9 @@ impl TrackParams {
         if !(0.0..=1.0).contains(&self.active_fraction) || !(0.0..=1.0).contains(&self.min_fitted_fraction) || !(0.0..=1.0).contains(&self.texture_rarity) {
             return bad("active_fraction, min_fitted_fraction and texture_rarity must be in [0, 1]".into());
         }
-        let positive = [self.surface_gate, self.max_median_error, self.texture_radius, self.texture_tolerance].iter().all(|&x| x > 0.0);
+        let positive = [self.surface_gate, self.max_median_error, self.texture_radius, self.texture_tolerance, self.gain_spacing].iter().all(|&x| x > 0.0);
         if !positive {
-            return bad("surface_gate, max_median_error, texture_radius and texture_tolerance must be > 0".into());
+            return bad("surface_gate, max_median_error, texture_radius, texture_tolerance and gain_spacing must be > 0".into());
         }
         if self.gain_centres > 200 || self.residual_centres > 200 || self.max_active_modes > 64 {
             return bad("gain_centres and residual_centres must be ≤ 200, max_active_modes ≤ 64".into());
@@ -614,7 +627,7 @@ pub fn track(source: &TrackSource, scan: &SurfaceTarget, texture: Option<&Textur
                 let mut kept = vec![0.0; prior.len()];
                 active.iter().for_each(|&k| kept[k] = c[k]);
                 rest = prior.apply(&rest, &kept);
-                let gains = gain_basis(source.face, prior, &c, &active, &rest, params.gain_centres);
+                let gains = gain_basis(source.face, &source.neutral.triangles, prior, &c, &active, &rest, params);
                 let g = stage("gains", &rest, &gains, &mut s, &params.local)?;
                 rest = gains.apply(&rest, &g);
             } else {
@@ -681,11 +694,23 @@ fn support(delta: &[DVec3], face: &[bool]) -> Vec<usize> {
 }
 
 /// Stage 2's basis: each active prior mode at its stage-1 weight, times each field of a partition
-/// of unity over that mode's own support (so each mode is reshaped at its own scale).
-fn gain_basis(face: &[bool], prior: &ShapeBasis, c: &[f64], active: &[usize], rest: &[DVec3], centres: usize) -> ShapeBasis {
+/// of unity over that mode's own support (so each mode is reshaped at its own scale), with as many
+/// centres as the support's area holds at `gain_spacing` (at most `gain_centres`).
+fn gain_basis(face: &[bool], triangles: &[[u32; 3]], prior: &ShapeBasis, c: &[f64], active: &[usize], rest: &[DVec3], params: &TrackParams) -> ShapeBasis {
+    let among: Vec<DVec3> = rest.iter().zip(face).filter(|(_, f)| **f).map(|(p, _)| *p).collect();
+    let spacing = params.gain_spacing * crate::Aabb::from_points(&among).diagonal();
+    let mut area = vec![0.0; rest.len()];
+    for t in triangles {
+        let [a, b, d] = t.map(|i| rest[i as usize]);
+        let third = (b - a).cross(d - a).length() / 6.0;
+        t.iter().for_each(|&i| area[i as usize] += third);
+    }
     let mut out = ShapeBasis::default();
     for &k in active {
-        let fields = partition_of_unity(rest, &support(&prior.deltas[k], face), centres);
+        let sup = support(&prior.deltas[k], face);
+        let a: f64 = sup.iter().map(|&i| area[i]).sum();
+        let centres = ((a / (spacing * spacing)).ceil() as usize).min(params.gain_centres).max(1);
+        let fields = partition_of_unity(rest, &sup, centres);
         for (m, f) in fields.iter().enumerate() {
             out.names.push(format!("{}:gain{m}", prior.names[k]));
             out.deltas.push(prior.deltas[k].iter().zip(f).map(|(d, w)| c[k] * w * *d).collect());
@@ -1036,6 +1061,26 @@ mod tests {
         // Each field is local: somewhere it is well above the uniform weight.
         let peaks: Vec<f64> = f.iter().map(|g| g.iter().cloned().fold(0.0, f64::max)).collect();
         assert!(peaks.iter().all(|&p| p > 2.0 / 12.0), "a field is nowhere twice the uniform weight 1/12: peaks {peaks:?}");
+    }
+
+    #[test]
+    fn a_small_support_gets_few_gain_fields() {
+        let (neutral, mut prior) = setup();
+        // A third mode on a small patch (an eyelid's share of the face): a few percent of the area.
+        let c = neutral.positions.iter().copied().fold(DVec3::NEG_INFINITY, DVec3::max) * DVec3::Y;
+        prior.names.push("small".into());
+        prior.deltas.push(neutral.positions.iter().map(|p| 0.1 * (-(p.distance_squared(c)) / 0.005).exp() * DVec3::Y).collect());
+        let face = vec![true; neutral.positions.len()];
+        let fields = |params: &TrackParams, name: &str| {
+            let b = gain_basis(&face, &neutral.triangles, &prior, &[1.0, 1.0, 1.0], &[0, 2], &neutral.positions, params);
+            b.names.iter().filter(|n| n.starts_with(&format!("{name}:"))).count()
+        };
+        let d = TrackParams::default();
+        assert_eq!(fields(&d, "bump"), d.gain_centres, "a large support keeps every gain field");
+        let small = fields(&d, "small");
+        assert!((1..=3).contains(&small), "{small} gain fields on a small support");
+        let fine = TrackParams { gain_spacing: 1e-3, ..Default::default() };
+        assert_eq!(fields(&fine, "small"), d.gain_centres, "with a fine spacing the cap decides");
     }
 
     #[test]
