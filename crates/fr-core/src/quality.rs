@@ -38,7 +38,8 @@
 //! lies at least `2·K·ℓ` inside the fitted region (`s ·` its rest-frame geodesic distance to the
 //! nearest vertex that is not fitted): the scan samples that vouch for it (within `K·ℓ`) are
 //! then none of those that vouch for the region's edge (within `K·ℓ` of it), so an edge that
-//! slid onto the scan's border does not carry its anchors along.
+//! slid onto the scan's border does not carry its anchors along. (Where fewer than four are
+//! anchored, a fitted region too thin to hold any, every fitted vertex predicts.)
 //!
 //! **Confidence** `cᵢ ∈ [0, 1]` turns an uncertainty `σᵢ` of the vertex's correspondence (a
 //! length, relative to D) into `cᵢ = 1 / (1 + (σᵢ / σ₀)²)`, `σ₀ = g_p / 4` (`g_p` the projection
@@ -398,7 +399,11 @@ fn scan_spacing(scan: &Mesh, near: &[Option<crate::bvh::ClosestPoint>], gate_abs
 /// sample, off the scan's border (`on_border`: per sample of `scan_tree`), become `filled`
 /// (module docs).
 fn predicted_filled(source: &Mesh, x: &[DVec3], mut provenance: Vec<Provenance>, (scan_tree, on_border): (&PointTree, &[bool]), reach: f64) -> Vec<Provenance> {
-    let anchored = anchored(source, x, &provenance, 2.0 * reach);
+    let mut anchored = anchored(source, x, &provenance, 2.0 * reach);
+    if anchored.len() < 4 {
+        // A fitted region too thin to hold anchors: every fitted vertex predicts.
+        anchored = (0..x.len() as u32).filter(|&i| provenance[i as usize] == Provenance::Fitted).collect();
+    }
     if anchored.len() < 4 {
         return provenance;
     }
