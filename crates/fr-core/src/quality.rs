@@ -301,9 +301,11 @@ pub fn assess(input: &QualityInput, refine: &RefineParams, face_gate: f64, warni
     let t = input.target;
     let diag = t.mesh.bounds().diagonal();
     let src_diag = input.source.bounds().diagonal().max(f64::MIN_POSITIVE);
-    let (provenance, spacing_abs) = classify(input, refine, diag);
+    // The source's edges, for the geodesic distances and the pieces.
+    let nb = input.source.vertex_neighbors();
+    let (provenance, spacing_abs) = classify(input, refine, diag, &nb);
     let pre = pre_projection_distances(input, refine, diag);
-    let edge = edge_distances(input.source, &provenance, src_diag);
+    let edge = edge_distances(input.source, &nb, &provenance, src_diag);
     let landmark_distance = landmark_distances(input.source, input.landmarks, src_diag);
     let before = metrics::surface_error(input.pre_projection, t.bvh, &t.mesh.triangles, t.border, face_gate, diag).stats;
     let g_p = refine.projection_max_distance.max(f64::MIN_POSITIVE);
@@ -318,14 +320,14 @@ pub fn assess(input: &QualityInput, refine: &RefineParams, face_gate: f64, warni
         .collect();
     let confidence = uncertainty.iter().map(|s| 1.0 / (1.0 + (s / (0.25 * g_p)).powi(2))).collect();
     let vertices = VertexQuality { provenance, confidence, pre_projection_distance: pre, edge_distance: edge, landmark_distance, uncertainty };
-    let regions = regions(input.source, &vertices);
+    let regions = regions(input.source, &nb, &vertices);
     let after = metrics::surface_error(input.fitted, t.bvh, &t.mesh.triangles, t.border, face_gate, diag).stats;
     let summary = summarize(input, refine, &vertices, &regions, [before, after], spacing_abs / diag.max(f64::MIN_POSITIVE), warnings);
     Quality { vertices, summary, regions }
 }
 
 /// Provenance per vertex and the scan spacing ℓ (target units), module docs.
-fn classify(input: &QualityInput, rp: &RefineParams, diag: f64) -> (Vec<Provenance>, f64) {
+fn classify(input: &QualityInput, rp: &RefineParams, diag: f64, nb: &[Vec<u32>]) -> (Vec<Provenance>, f64) {
     let (t, source, x) = (input.target, input.source, input.fitted);
     let gates = Gates { distance_abs: rp.projection_max_distance * diag, cos_min: rp.max_normal_angle.cos(), reject_border: rp.reject_border };
     // The scan's samples: its vertices that a triangle uses.
@@ -370,7 +372,7 @@ fn classify(input: &QualityInput, rp: &RefineParams, diag: f64) -> (Vec<Provenan
             }
         })
         .collect();
-    (predicted_filled(source, x, provenance, (&scan_tree, &sample_border), reach), spacing)
+    (predicted_filled(source, x, provenance, (&scan_tree, &sample_border), (reach, rest_reach), nb), spacing)
 }
 
 /// ℓ of the module docs (target units): the median edge length of the scan triangles whose
@@ -398,8 +400,15 @@ fn scan_spacing(scan: &Mesh, near: &[Option<crate::bvh::ClosestPoint>], gate_abs
 /// The covered vertices whose anchored neighbourhood puts them beyond `reach` of every scan
 /// sample, off the scan's border (`on_border`: per sample of `scan_tree`), become `filled`
 /// (module docs).
-fn predicted_filled(source: &Mesh, x: &[DVec3], mut provenance: Vec<Provenance>, (scan_tree, on_border): (&PointTree, &[bool]), reach: f64) -> Vec<Provenance> {
-    let mut anchored = anchored(source, x, &provenance, 2.0 * reach);
+fn predicted_filled(
+    source: &Mesh,
+    x: &[DVec3],
+    mut provenance: Vec<Provenance>,
+    (scan_tree, on_border): (&PointTree, &[bool]),
+    (reach, rest_reach): (f64, f64),
+    nb: &[Vec<u32>],
+) -> Vec<Provenance> {
+    let mut anchored = anchored(source, nb, &provenance, 2.0 * rest_reach);
     if anchored.len() < 4 {
         // A fitted region too thin to hold anchors: every fitted vertex predicts.
         anchored = (0..x.len() as u32).filter(|&i| provenance[i as usize] == Provenance::Fitted).collect();
@@ -424,14 +433,12 @@ fn predicted_filled(source: &Mesh, x: &[DVec3], mut provenance: Vec<Provenance>,
     provenance
 }
 
-/// The anchored vertices (module docs): fitted, and at least `depth_abs` (target units: rest
-/// geodesic distance × `s`) from every vertex that is not; all fitted ones when none is not.
-fn anchored(source: &Mesh, x: &[DVec3], provenance: &[Provenance], depth_abs: f64) -> Vec<u32> {
-    let nb = source.vertex_neighbors();
+/// The anchored vertices (module docs): fitted, and at least `rest_depth` (rest-frame geodesic
+/// distance over the edges `nb`) from every vertex that is not; all fitted ones when none is not.
+fn anchored(source: &Mesh, nb: &[Vec<u32>], provenance: &[Provenance], rest_depth: f64) -> Vec<u32> {
     let not_fitted: Vec<bool> = provenance.iter().map(|&p| p != Provenance::Fitted).collect();
-    let depth = dijkstra(source, &nb, &not_fitted);
-    let rest_depth = depth_abs / edge_stretch(source, x);
-    (0..x.len() as u32).filter(|&i| provenance[i as usize] == Provenance::Fitted && depth[i as usize].is_none_or(|d| d >= rest_depth)).collect()
+    let depth = dijkstra(source, nb, &not_fitted);
+    (0..provenance.len() as u32).filter(|&i| provenance[i as usize] == Provenance::Fitted && depth[i as usize].is_none_or(|d| d >= rest_depth)).collect()
 }
 
 /// `s` of the module docs: the median ratio of fitted to rest edge length over the source's
@@ -469,11 +476,10 @@ fn pre_projection_distances(input: &QualityInput, rp: &RefineParams, diag: f64) 
 /// Signed geodesic distance (edge lengths in the rest frame / `src_diag`) to the edge of the
 /// fitted region: multi-source Dijkstra from the fitted vertices over the others and from the
 /// others over the fitted ones.
-fn edge_distances(source: &Mesh, provenance: &[Provenance], src_diag: f64) -> Vec<Option<f64>> {
-    let nb = source.vertex_neighbors();
+fn edge_distances(source: &Mesh, nb: &[Vec<u32>], provenance: &[Provenance], src_diag: f64) -> Vec<Option<f64>> {
     let fitted: Vec<bool> = provenance.iter().map(|&p| p == Provenance::Fitted).collect();
-    let outside = dijkstra(source, &nb, &fitted);
-    let inside = dijkstra(source, &nb, &fitted.iter().map(|f| !f).collect::<Vec<_>>());
+    let outside = dijkstra(source, nb, &fitted);
+    let inside = dijkstra(source, nb, &fitted.iter().map(|f| !f).collect::<Vec<_>>());
     (0..provenance.len())
         .map(|i| {
             if fitted[i] {
@@ -527,7 +533,7 @@ fn landmark_distances(source: &Mesh, landmarks: &[LandmarkMatch], src_diag: f64)
 }
 
 /// Connected pieces of filled / rejected vertices (over the source's edges), largest first.
-fn regions(source: &Mesh, v: &VertexQuality) -> Regions {
+fn regions(source: &Mesh, nb: &[Vec<u32>], v: &VertexQuality) -> Regions {
     let n = v.provenance.len();
     let mut counts = ProvenanceCounts::default();
     for p in &v.provenance {
@@ -537,7 +543,6 @@ fn regions(source: &Mesh, v: &VertexQuality) -> Regions {
             Provenance::Rejected => counts.rejected += 1,
         }
     }
-    let nb = source.vertex_neighbors();
     let border = source.border_vertices();
     let bounds = source.bounds();
     let (centre, half) = (bounds.center(), 0.5 * bounds.size());

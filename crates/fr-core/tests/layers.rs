@@ -269,3 +269,40 @@ fn the_function_scanner_counts_bodies_and_skips_declarations() {
     let got = function_lengths(text);
     assert_eq!(got, vec![("a".to_string(), 1, 3), ("c".to_string(), 5, 5)]);
 }
+
+/// The code before a file's inline test module (`#[cfg(test)] mod tests { … }`, which the project
+/// keeps at the end); a `#[cfg(test)] mod tests;` declaration is not one.
+fn production_part(code: &str) -> &str {
+    let inline = |i: &usize| code[i + "#[cfg(test)]".len()..].trim_start().strip_prefix("mod tests").is_some_and(|r| r.trim_start().starts_with('{'));
+    code.match_indices("#[cfg(test)]").map(|(i, _)| i).find(inline).map_or(code, |i| &code[..i])
+}
+
+#[test]
+fn no_unwrap_or_expect_where_input_is_read_or_the_cli_runs() {
+    // A bad file must give an error naming it, never a panic: fr-core's `io` (which reads every
+    // input) and the `fr` binary's code have no `unwrap()` / `expect(` outside their tests.
+    let cli = root().join("../fr-cli/src");
+    let mut files = rs_files(&root().join("src/io"));
+    files.extend(rs_files(&cli));
+    assert!(files.len() > 10, "only {} files found", files.len());
+    let mut found = Vec::new();
+    for file in files.iter().filter(|f| f.file_name().is_none_or(|n| n != "tests.rs")) {
+        let text = code(&std::fs::read_to_string(file).unwrap());
+        for (k, line) in production_part(&text).lines().enumerate() {
+            if line.contains(".unwrap()") || line.contains(".expect(") {
+                found.push(format!("{}:{}: {}", file.display(), k + 1, line.trim()));
+            }
+        }
+    }
+    assert!(found.is_empty(), "unwrap/expect in production code:\n{}", found.join("\n"));
+}
+
+#[test]
+fn the_production_part_stops_at_the_test_module() {
+    let text = "fn a() -> u32 { f()? }\n#[cfg(test)]\nmod tests { fn t() { x.unwrap(); } }\n";
+    assert_eq!(production_part(text), "fn a() -> u32 { f()? }\n");
+    assert!(!production_part(text).contains("unwrap"));
+    assert_eq!(production_part("fn b() {}\n"), "fn b() {}\n");
+    let declared = "#[cfg(test)]\nmod tests;\nfn c() { y.unwrap(); }\n";
+    assert_eq!(production_part(declared), declared, "a declared test file does not end the code");
+}
