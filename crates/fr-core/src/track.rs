@@ -22,7 +22,7 @@
 //! Each Gauss–Newton step minimises, in the neutral's frame,
 //!
 //! ```text
-//! Σᵢ (nᵢ·(xᵢ − qᵢ))²  +  w_t Σⱼ ‖xⱼ − tⱼ‖²  +  μ ‖c‖²
+//! Σᵢ (nᵢ·(xᵢ − qᵢ))²  +  w_t Σⱼ ‖xⱼ − tⱼ‖²  +  Σₖ μₖ cₖ²
 //! ```
 //!
 //! over a farthest-point sample i (closest points qᵢ on the scan, gated by distance, normal and
@@ -31,9 +31,11 @@
 //! texture around vertex j (a colour rare in its neighbourhood) is found again near the model in
 //! the expression scan; the centroid of that colour there, less the vertex's offset from the
 //! centroid in the neutral, is tⱼ. That pins the slide along the surface that point-to-plane
-//! distances cannot see (an eyelid closing over the eye). μ relaxes from stiff to
-//! `regularization` (relative to the mean diagonal of the normal equations' coefficient block,
-//! so it is dimensionless), S is rigid (a session has one scale).
+//! distances cannot see (an eyelid closing over the eye). μₖ relaxes from stiff to
+//! `regularization` times mode k's own diagonal entry of the normal equations (at least
+//! `regularization_floor` times their mean), so it is dimensionless and holds a small mode (an
+//! eyelid) no harder than a large one (the jaw) for what each moves; S is rigid (a session has
+//! one scale).
 //!
 //! The result is checked: a scan is *rejected* (not the same person, or the tracking failed)
 //! when the median distance of the fit to it or the fraction of the neutral's face that found it
@@ -60,19 +62,31 @@ use crate::{Error, Mesh, Result};
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct StageParams {
-    /// Vertices sampled (farthest-point) for the correspondences. Default 1500.
+    /// Vertices sampled (farthest-point) for the correspondences; a neutral with no more
+    /// vertices than this uses all of them. Default 10000: an eyelid is about 1 % of a face's
+    /// area, and with 1500 samples (some 16 on it) which of session_000's blinks were found
+    /// depended on where the samples fell (the same session tracked from the true neutral placed
+    /// eyes_closed 72 % off; with every vertex, 26 %).
     pub samples: usize,
     /// Gauss–Newton steps (each with new correspondences). Default 40.
     pub max_iterations: usize,
     /// Stop when the correspondence RMSE changes by less than this fraction (once relaxed).
     /// Default 1e-3.
     pub rmse_epsilon: f64,
-    /// Dimensionless Tikhonov weight on the coefficients at the end. Default 1e-3.
+    /// Dimensionless Tikhonov weight on the coefficients at the end: each coefficient is held by
+    /// this times its own diagonal entry of the normal equations (what the mode moves at the
+    /// paired samples), at least `regularization_floor` times their mean. Default 1e-3.
     pub regularization: f64,
+    /// The least diagonal entry the regularization scales, as a fraction of their mean. Default
+    /// 0.1. Scaled by the mean alone (as before), a small mode was held hardest: an eyelid's
+    /// blink, which moves few samples, ended at about 60 % of its weight (session_000's
+    /// eyes_closed 22 % off, 19 % now); with no floor a mode that moves almost nothing would be
+    /// free.
+    pub regularization_floor: f64,
     /// The first step's weight; it relaxes by `regularization_decay` per step: the fit starts
     /// stiff (few, large modes move), which keeps it out of local minima. Default 1.
     pub initial_regularization: f64,
-    /// Factor per step. Default 0.7.
+    /// Factor per step. Default 0.5.
     pub regularization_decay: f64,
     /// Correspondence gate, relative to the scan's diagonal. Default 0.08 (an open jaw moves the
     /// chin by several percent of it).
@@ -99,12 +113,13 @@ pub struct StageParams {
 impl Default for StageParams {
     fn default() -> Self {
         StageParams {
-            samples: 1500,
+            samples: 10_000,
             max_iterations: 40,
             rmse_epsilon: 1e-3,
             regularization: 1e-3,
+            regularization_floor: 0.1,
             initial_regularization: 1.0,
-            regularization_decay: 0.7,
+            regularization_decay: 0.5,
             max_distance: 0.08,
             max_normal_angle: 35f64.to_radians(),
             reject_border: true,
@@ -208,12 +223,13 @@ impl TrackParams {
                 && p.max_iterations <= 10_000
                 && p.max_distance > 0.0
                 && p.regularization >= 0.0
+                && (0.0..=1.0).contains(&p.regularization_floor)
                 && p.initial_regularization >= 0.0
                 && (0.0..=1.0).contains(&p.regularization_decay)
                 && p.texture_weight >= 0.0;
             if !ok {
                 return bad(format!(
-                    "{name}: samples ≥ 8, max_iterations 1..=10000, max_distance > 0, regularizations ≥ 0, regularization_decay in [0, 1], texture_weight ≥ 0"
+                    "{name}: samples ≥ 8, max_iterations 1..=10000, max_distance > 0, regularizations ≥ 0, regularization_floor and regularization_decay in [0, 1], texture_weight ≥ 0"
                 ));
             }
         }
@@ -433,7 +449,7 @@ fn fit_stage(
             rows.extend(texture_rows(t, &model, &s, track, params.texture_weight, diag));
             report.texture_matches = rows.len() - before;
         }
-        let step = solve_step(&rows, &shape, basis, &c, cen, reg)?;
+        let step = solve_step(&rows, &shape, basis, &c, cen, reg, params.regularization_floor)?;
         for j in 0..k {
             c[j] += step[j];
         }
@@ -503,7 +519,7 @@ fn texture_rows(t: &TextureCue, model: &[DVec3], s: &Similarity, params: &TrackP
 
 /// One regularised Gauss–Newton step: unknowns [δc (k), ω (3), τ (3)]; the linearised model of
 /// vertex v is x + B δc + ω × (x − cen) + τ.
-fn solve_step(rows: &[Row], shape: &[DVec3], basis: &ShapeBasis, c: &[f64], cen: DVec3, reg: f64) -> Result<Vec<f64>> {
+fn solve_step(rows: &[Row], shape: &[DVec3], basis: &ShapeBasis, c: &[f64], cen: DVec3, reg: f64, floor: f64) -> Result<Vec<f64>> {
     let k = basis.len();
     let unknowns = k + 6;
     let push = |v: u32, x: DVec3, dir: DVec3, out: &mut Vec<f64>| {
@@ -525,8 +541,9 @@ fn solve_step(rows: &[Row], shape: &[DVec3], basis: &ShapeBasis, c: &[f64], cen:
     let at = a.transpose();
     let mut n = &at * &a;
     let mut rhs = &at * DVector::from_vec(b);
-    let mu = reg * (0..k).map(|j| n[(j, j)]).sum::<f64>() / k.max(1) as f64;
+    let least = floor * (0..k).map(|j| n[(j, j)]).sum::<f64>() / k.max(1) as f64;
     for j in 0..k {
+        let mu = reg * n[(j, j)].max(least);
         n[(j, j)] += mu;
         rhs[j] -= mu * c[j];
     }
@@ -1033,6 +1050,31 @@ mod tests {
         assert!(r.stages.iter().all(|s| s.iterations > 0));
         // The fit in the scan's frame lies on the scan.
         assert!(r.surface_error.median < 1e-3, "{:?}", r.surface_error);
+    }
+
+    #[test]
+    fn a_small_mode_is_held_no_harder_than_a_large_one() {
+        // A wide bump and a narrow one (an eyelid beside a jaw): each regularized by what it
+        // moves, the narrow one comes out at its weight; held by the mean of the normal
+        // equations' diagonal (a floor of 1), it is shrunk.
+        let (neutral, wide) = setup();
+        let narrow: Vec<DVec3> = neutral.positions.iter().map(|p| 0.3 * (-(p.distance_squared(-DVec3::X)) / 0.004).exp() * *p).collect();
+        let prior = ShapeBasis { names: vec!["wide".into(), "narrow".into()], deltas: vec![wide.deltas[0].clone(), narrow] };
+        let expr = prior.apply(&neutral.positions, &[0.8, 0.8]);
+        let (m, bvh, n, b) = target_of(&neutral, expr);
+        let scan = SurfaceTarget { mesh: &m, bvh: &bvh, face_normals: &n, border: &b };
+        let face = vec![true; neutral.positions.len()];
+        let source = TrackSource { neutral: &neutral, prior: Some(&prior), face: &face };
+        let weight = |floor: f64| {
+            let mut params = TrackParams { gain_centres: 0, ..TrackParams::default() };
+            params.prior.regularization = 0.02;
+            params.prior.regularization_floor = floor;
+            let t = track(&source, &scan, None, &params).unwrap();
+            t.report.active_modes.iter().find(|m| m.name == "narrow").map_or(0.0, |m| m.weight)
+        };
+        let (own, mean) = (weight(0.1), weight(1.0));
+        assert!((own - 0.8).abs() < 0.03 * 0.8, "the narrow mode's weight {own} (truth 0.8)");
+        assert!(mean < own - 0.03 * 0.8, "held by the mean it is {mean}, by its own {own}");
     }
 
     #[test]
