@@ -57,7 +57,75 @@ pub fn pair(x: DVec3, n: DVec3, target: &SurfaceTarget, gates: &Gates) -> Pair {
     Pair::Accepted { point: h.point, distance: h.distance, triangle: h.triangle }
 }
 
+/// [`pair`] with a narrower border test: with `gates.reject_border` the pair is refused only
+/// when its closest point lies on the target's border itself — every corner of the triangle
+/// that carries it (barycentric weight above 1e-9) is a border vertex, i.e. it is a border
+/// vertex or on an edge between two — rather than anywhere on a triangle that touches the
+/// border. A point beyond a hole or a cropped edge has its closest point on the border (the
+/// clamp) and is still refused; a point above the inside of a border triangle pairs.
+pub fn pair_off_border(x: DVec3, n: DVec3, target: &SurfaceTarget, gates: &Gates) -> Pair {
+    let Some(h) = target.bvh.closest_point(x, gates.distance_abs) else { return Pair::Far };
+    if n.dot(target.face_normals[h.triangle as usize]) < gates.cos_min {
+        return Pair::Normal;
+    }
+    if gates.reject_border && foot_on_border(target, h.triangle, h.barycentric) {
+        return Pair::Border;
+    }
+    Pair::Accepted { point: h.point, distance: h.distance, triangle: h.triangle }
+}
+
+/// Does the point of target triangle `t` at barycentric `b` lie on the border (every corner
+/// carrying it — weight above 1e-9 — a border vertex)?
+pub fn foot_on_border(target: &SurfaceTarget, t: u32, b: DVec3) -> bool {
+    let corners = target.mesh.triangles[t as usize];
+    corners.iter().zip(b.to_array()).all(|(&v, w)| w <= 1e-9 || target.border[v as usize])
+}
+
 /// Does target triangle `t` have a border vertex?
 pub fn touches_border(target: &SurfaceTarget, t: u32) -> bool {
     target.mesh.triangles[t as usize].iter().any(|&v| target.border[v as usize])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The square (0,0)-(2,0)-(2,2)-(0,2) as four triangles around its centre (vertex 4), with
+    /// the border flags given.
+    fn square(border: [bool; 5]) -> (Mesh, Bvh, Vec<DVec3>, Vec<bool>) {
+        let p = vec![DVec3::new(0.0, 0.0, 0.0), DVec3::new(2.0, 0.0, 0.0), DVec3::new(2.0, 2.0, 0.0), DVec3::new(0.0, 2.0, 0.0), DVec3::new(1.0, 1.0, 0.0)];
+        let m = Mesh::new(p, vec![[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]);
+        let bvh = Bvh::from_mesh(&m);
+        let n = m.face_normals();
+        (m, bvh, n, border.to_vec())
+    }
+
+    #[test]
+    fn off_border_refuses_only_feet_on_the_border() {
+        let (m, bvh, fnorm, border) = square([true, true, true, true, false]);
+        let t = SurfaceTarget { mesh: &m, bvh: &bvh, face_normals: &fnorm, border: &border };
+        let g = Gates { distance_abs: 1.0, cos_min: 0.5, reject_border: true };
+        let up = DVec3::Z;
+        // Above the inside of triangle 0 (it touches the border): `pair` refuses, the foot test accepts.
+        let inside = DVec3::new(1.0, 0.5, 0.3);
+        assert_eq!(pair(inside, up, &t, &g), Pair::Border);
+        match pair_off_border(inside, up, &t, &g) {
+            Pair::Accepted { point, distance, .. } => {
+                assert!(point.distance(DVec3::new(1.0, 0.5, 0.0)) < 1e-12);
+                assert!((distance - 0.3).abs() < 1e-12);
+            }
+            p => panic!("expected a pair, got {p:?}"),
+        }
+        // Beyond the edge 0–1 (y < 0): the foot is clamped onto the border edge → refused.
+        assert_eq!(pair_off_border(DVec3::new(1.0, -0.2, 0.1), up, &t, &g), Pair::Border);
+        // Beyond the corner 0: the foot is the border vertex → refused.
+        assert_eq!(pair_off_border(DVec3::new(-0.2, -0.2, 0.1), up, &t, &g), Pair::Border);
+        // The edge 0–4 runs to the interior vertex 4: a foot on it is not on the border.
+        assert!(matches!(pair_off_border(DVec3::new(0.5, 0.5, 0.2), up, &t, &g), Pair::Accepted { .. }));
+        // Without the border gate both accept; the normal and distance gates still apply.
+        let open = Gates { reject_border: false, ..g };
+        assert!(matches!(pair_off_border(DVec3::new(1.0, -0.2, 0.1), up, &t, &open), Pair::Accepted { .. }));
+        assert_eq!(pair_off_border(inside, DVec3::X, &t, &g), Pair::Normal);
+        assert_eq!(pair_off_border(DVec3::new(1.0, 0.5, 3.0), up, &t, &g), Pair::Far);
+    }
 }

@@ -14,7 +14,7 @@ use crate::align::{self, AlignParams, Alignment};
 use crate::basis::{self, BasisFit, BasisParams, ShapeBasis};
 use crate::bvh::{Bvh, ClosestPoint};
 use crate::clean::{self, CleanParams, CleanReport};
-use crate::correspondence::SurfaceTarget;
+use crate::correspondence::{SurfaceTarget, foot_on_border};
 use crate::icp::{self, Cloud, IcpParams, IcpTarget};
 use crate::landmarks::{self, LandmarkMatch, LandmarkSearchParams, SearchTarget, SourceLandmark, TargetLandmark};
 use crate::metrics::{self, ErrorStats};
@@ -72,6 +72,12 @@ pub struct RegisterParams {
     /// the landmark search from the similarity fitted to the previous pass's result (helps when
     /// the initial alignment is poor; on the bundled cases it is a wash). Default 1.
     pub landmark_passes: usize,
+    /// After the basis fit (without `basis_landmark_search`), a searched landmark whose fitted
+    /// model vertex the scan does not show — farther from it than the surface passes' gate
+    /// (`refine.projection_max_distance`), or with its closest point on the scan's border (a
+    /// crop, a hole) — is anchored at the model's vertex rather than at that closest point
+    /// (which would drag the face onto the crop's edge). Default true.
+    pub off_scan_landmarks_at_model: bool,
 }
 
 impl Default for RegisterParams {
@@ -98,6 +104,7 @@ impl Default for RegisterParams {
             face_gate: 0.02,
             landmark_passes: 1,
             max_search_points: 60_000,
+            off_scan_landmarks_at_model: true,
         }
     }
 }
@@ -747,13 +754,17 @@ impl PassContext<'_> {
         clock.stop("basis_fit");
         if !params.basis_landmark_search {
             // Searched landmarks move to where the fitted model puts their vertices, on the
-            // surface; given ones stay.
+            // surface — or, where the scan does not show that place, at the model's vertex
+            // itself (`off_scan_landmarks_at_model`); given ones stay.
+            let gate = params.refine.projection_max_distance * self.target.diagonal;
+            let surface = self.target.surface();
             for m in matches.iter_mut().filter(|m| !m.given) {
                 let p = fit.target_from_source.apply(rest.positions[m.vertex as usize]);
                 if let Some(h) = self.target.bvh.closest_point(p, f64::INFINITY) {
-                    m.moved_abs = h.point.distance(m.target.point());
+                    let at = if params.off_scan_landmarks_at_model { shown_or_model(&m.name, p, &h, gate, &surface) } else { on_surface(&m.name, &h) };
+                    m.moved_abs = at.point().distance(m.target.point());
                     m.residual_abs = h.distance;
-                    m.target = on_surface(&m.name, &h);
+                    m.target = at;
                 }
             }
         } else if !to_search.is_empty() {
@@ -767,6 +778,17 @@ impl PassContext<'_> {
 /// A target landmark named `name` at a closest point.
 fn on_surface(name: &str, h: &ClosestPoint) -> TargetLandmark {
     TargetLandmark { name: name.to_string(), position: h.point.to_array(), triangle: Some(h.triangle), barycentric: Some(h.barycentric.to_array()) }
+}
+
+/// The target of a landmark whose fitted model vertex is at `p`, with closest scan point `h`:
+/// that point where the scan shows the place (within `gate_abs` of `p`, not on the scan's
+/// border), else `p` itself (off the scan: [`RegisterParams::off_scan_landmarks_at_model`]).
+fn shown_or_model(name: &str, p: DVec3, h: &ClosestPoint, gate_abs: f64, scan: &SurfaceTarget) -> TargetLandmark {
+    if h.distance <= gate_abs && !foot_on_border(scan, h.triangle, h.barycentric) {
+        on_surface(name, h)
+    } else {
+        TargetLandmark { name: name.to_string(), position: p.to_array(), triangle: None, barycentric: None }
+    }
 }
 
 /// The output landmarks: given ones as given; searched ones where their vertex ended, on the
@@ -834,4 +856,30 @@ fn merge_matches(
             None => found.remove(&l.name).ok_or_else(|| Error::numerical("landmarks", format!("no match for {:?}", l.name))),
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_landmark_the_scan_does_not_show_stays_at_the_model() {
+        // The square (0,0)-(2,0)-(2,2)-(0,2) as four triangles around its centre (vertex 4, the
+        // only one not on the border).
+        let p = vec![DVec3::new(0.0, 0.0, 0.0), DVec3::new(2.0, 0.0, 0.0), DVec3::new(2.0, 2.0, 0.0), DVec3::new(0.0, 2.0, 0.0), DVec3::new(1.0, 1.0, 0.0)];
+        let m = Mesh::new(p, vec![[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]);
+        let (bvh, normals, border) = (Bvh::from_mesh(&m), m.face_normals(), m.border_vertices());
+        assert_eq!(border, vec![true, true, true, true, false]);
+        let scan = SurfaceTarget { mesh: &m, bvh: &bvh, face_normals: &normals, border: &border };
+        let at = |p: DVec3| {
+            let h = bvh.closest_point(p, f64::INFINITY).unwrap();
+            shown_or_model("l", p, &h, 0.2, &scan).point()
+        };
+        // 0.1 above the inside: shown, on the surface below it.
+        assert!(at(DVec3::new(1.0, 0.5, 0.1)).distance(DVec3::new(1.0, 0.5, 0.0)) < 1e-12);
+        // 0.3 above (beyond the 0.2 gate): the model's vertex itself.
+        assert_eq!(at(DVec3::new(1.0, 0.5, 0.3)), DVec3::new(1.0, 0.5, 0.3));
+        // Beyond the edge 0–1, 0.1 from it: its closest point is on the border, so not shown.
+        assert_eq!(at(DVec3::new(1.0, -0.1, 0.0)), DVec3::new(1.0, -0.1, 0.0));
+    }
 }

@@ -39,7 +39,7 @@ use glam::DVec3;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::correspondence::{Gates, Pair, SurfaceTarget, pair};
+use crate::correspondence::{Gates, Pair, SurfaceTarget, pair, pair_off_border};
 use crate::spatial::farthest_point_sample;
 use crate::tps::Tps;
 use crate::{Mesh, Progress, Result};
@@ -79,6 +79,11 @@ pub struct RefineParams {
     /// After the surface passes, put every vertex with a valid pair exactly onto the scan (the
     /// fit then copies the scan's noise). Default false.
     pub snap: bool,
+    /// With `reject_border`, the surface passes (and the snap) refuse only pairs whose closest
+    /// point lies on the scan's border itself ([`crate::correspondence::pair_off_border`]):
+    /// a vertex above the inside of a triangle at a hole or a crop is pulled onto it. The TPS
+    /// stages keep refusing every triangle that touches the border. Default true.
+    pub border_feet_only: bool,
 }
 
 impl Default for RefineParams {
@@ -96,6 +101,7 @@ impl Default for RefineParams {
             tangential_weight: 0.0,
             landmark_regularization: 0.01,
             snap: false,
+            border_feet_only: true,
         }
     }
 }
@@ -222,6 +228,7 @@ pub fn refine(
     params: &RefineParams,
     progress: Option<Progress>,
 ) -> Result<Refined> {
+    let pair: Pairing = if params.border_feet_only { pair_off_border } else { pair };
     let diag = target.mesh.bounds().diagonal();
     let cos_min = params.max_normal_angle.cos();
     let tps_gates = Gates { distance_abs: params.max_distance * diag, cos_min, reject_border: params.reject_border };
@@ -239,7 +246,7 @@ pub fn refine(
     let smoother = OffsetSmoother::new(source, &x, anchors, params.surface_smoothing * source.bounds().diagonal());
     let mut last_pairs = Vec::new();
     for _ in 0..params.projection_passes {
-        let (pairs, stage) = surface_pass(source, &mut x, target, &gates, &smoother, params.smoothing_iterations);
+        let (pairs, stage) = surface_pass(source, &mut x, (target, pair), &gates, &smoother, params.smoothing_iterations);
         stages.push(stage);
         last_pairs = pairs;
         tick(stages.len());
@@ -313,7 +320,7 @@ fn tps_stages(
 fn surface_pass(
     source: &Mesh,
     x: &mut [DVec3],
-    target: &SurfaceTarget,
+    (target, pair): (&SurfaceTarget, Pairing),
     gates: &Gates,
     smoother: &OffsetSmoother,
     iterations: usize,
@@ -340,6 +347,9 @@ fn surface_pass(
     stage.kept_against_folds = undo_folds(source, &before, x);
     (pairs, stage)
 }
+
+/// A pairing function: [`pair`] or [`pair_off_border`].
+type Pairing = fn(DVec3, DVec3, &SurfaceTarget, &Gates) -> Pair;
 
 /// The screened-Laplacian smoothing of per-vertex offsets (module docs), on the source's edges.
 struct OffsetSmoother {
@@ -493,10 +503,14 @@ mod tests {
         let fitted: Vec<DVec3> = source.positions.iter().map(|p| *p + DVec3::new(0.0, 0.0, 0.1)).collect();
         // Surface passes only (a flat grid has no TPS: its affine part is undetermined).
         let params = RefineParams { regularization: Vec::new(), reject_border: false, max_distance: 0.1, projection_max_distance: 0.1, ..Default::default() };
-        let r = refine(&source, &fitted, &[], &target, &params, None).unwrap();
-        for (p, q) in r.positions.iter().zip(&source.positions) {
-            assert!(p.z.abs() < 1e-6, "left {} above the target", p.z);
-            assert!((p.truncate() - q.truncate()).length() < 1e-6, "slid by {}", (p.truncate() - q.truncate()).length());
+        // The same with either border test (no border here: they agree).
+        for border_feet_only in [false, true] {
+            let params = RefineParams { border_feet_only, ..params.clone() };
+            let r = refine(&source, &fitted, &[], &target, &params, None).unwrap();
+            for (p, q) in r.positions.iter().zip(&source.positions) {
+                assert!(p.z.abs() < 1e-6, "left {} above the target", p.z);
+                assert!((p.truncate() - q.truncate()).length() < 1e-6, "slid by {}", (p.truncate() - q.truncate()).length());
+            }
         }
     }
 }
