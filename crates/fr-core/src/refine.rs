@@ -22,7 +22,9 @@
 //! by stage and the landmarks held ρ = `landmark_regularization` times stiffer; X = f(P).
 //!
 //! Surface passes: each vertex's offset along its own normal to the target, hᵢ⁰ = nᵢ·(qᵢ − xᵢ)
-//! (same gates, the tighter projection gate), is smoothed over the mesh by solving
+//! (same gates, the tighter projection gate; with `border_feet_only` the border gate refuses
+//! only a closest point on the border itself, so a vertex above the inside of a triangle at a
+//! hole or a crop still pairs), is smoothed over the mesh by solving
 //!
 //! ```text
 //! min_h  Σᵢ wᵢ (hᵢ − hᵢ⁰)²  +  α Σ_(i,j) edges (hᵢ − hⱼ)²,     α = (r / ℓ)²
