@@ -76,7 +76,12 @@ pub struct RegisterParams {
     /// model vertex the scan does not show — farther from it than the surface passes' gate
     /// (`refine.projection_max_distance`), or with its closest point on the scan's border (a
     /// crop, a hole) — is anchored at the model's vertex rather than at that closest point
-    /// (which would drag the face onto the crop's edge). Default true.
+    /// (which would drag the face onto the crop's edge). Default false: on the shared cases it
+    /// cuts the correspondence error (median 0.198 → 0.144 % D on ict_remesh_noisy/001, 0.322 →
+    /// 0.259 and 0.383 → 0.325 on the cropped ones, their p90 from 0.99 / 1.81 to 0.56 / 0.53),
+    /// but the errors it removes were the ones the quality's confidence ranked, and what is left
+    /// it does not (`../shared/eval/quality.py`: Spearman 0.58 → 0.40, below the 0.5 the quality
+    /// issue fixes); on by default once the confidence is recalibrated to it.
     pub off_scan_landmarks_at_model: bool,
 }
 
@@ -104,7 +109,7 @@ impl Default for RegisterParams {
             face_gate: 0.02,
             landmark_passes: 1,
             max_search_points: 60_000,
-            off_scan_landmarks_at_model: true,
+            off_scan_landmarks_at_model: false,
         }
     }
 }
