@@ -80,8 +80,8 @@ pub struct StageParams {
     /// The least diagonal entry the regularization scales, as a fraction of their mean. Default
     /// 0.1. Scaled by the mean alone (as before), a small mode was held hardest: an eyelid's
     /// blink, which moves few samples, ended at about 60 % of its weight (session_000's
-    /// eyes_closed 22 % off, 19 % now); with no floor a mode that moves almost nothing would be
-    /// free.
+    /// eyes_closed from the same neutral: 22.4 % off, 18.8 % with this rule); with no floor a
+    /// mode that moves almost nothing would be free.
     pub regularization_floor: f64,
     /// The first step's weight; it relaxes by `regularization_decay` per step: the fit starts
     /// stiff (few, large modes move), which keeps it out of local minima. Default 1.
