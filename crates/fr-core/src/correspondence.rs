@@ -7,7 +7,7 @@
 use glam::DVec3;
 
 use crate::Mesh;
-use crate::bvh::Bvh;
+use crate::bvh::{Bvh, ClosestPoint};
 
 /// The target side of a surface fit: the mesh with what its queries need, built once.
 pub struct SurfaceTarget<'a> {
@@ -47,11 +47,16 @@ pub struct Gates {
 
 /// Pairs `x` (normal `n`) with its closest target point, gated (module docs).
 pub fn pair(x: DVec3, n: DVec3, target: &SurfaceTarget, gates: &Gates) -> Pair {
+    gated(x, n, target, gates, |t, h| touches_border(t, h.triangle))
+}
+
+/// The gates of [`pair`] with the border test `on_border` (run when `gates.reject_border`).
+fn gated(x: DVec3, n: DVec3, target: &SurfaceTarget, gates: &Gates, on_border: impl Fn(&SurfaceTarget, &ClosestPoint) -> bool) -> Pair {
     let Some(h) = target.bvh.closest_point(x, gates.distance_abs) else { return Pair::Far };
     if n.dot(target.face_normals[h.triangle as usize]) < gates.cos_min {
         return Pair::Normal;
     }
-    if gates.reject_border && touches_border(target, h.triangle) {
+    if gates.reject_border && on_border(target, &h) {
         return Pair::Border;
     }
     Pair::Accepted { point: h.point, distance: h.distance, triangle: h.triangle }
@@ -64,14 +69,7 @@ pub fn pair(x: DVec3, n: DVec3, target: &SurfaceTarget, gates: &Gates) -> Pair {
 /// border. A point beyond a hole or a cropped edge has its closest point on the border (the
 /// clamp) and is still refused; a point above the inside of a border triangle pairs.
 pub fn pair_off_border(x: DVec3, n: DVec3, target: &SurfaceTarget, gates: &Gates) -> Pair {
-    let Some(h) = target.bvh.closest_point(x, gates.distance_abs) else { return Pair::Far };
-    if n.dot(target.face_normals[h.triangle as usize]) < gates.cos_min {
-        return Pair::Normal;
-    }
-    if gates.reject_border && foot_on_border(target, h.triangle, h.barycentric) {
-        return Pair::Border;
-    }
-    Pair::Accepted { point: h.point, distance: h.distance, triangle: h.triangle }
+    gated(x, n, target, gates, |t, h| foot_on_border(t, h.triangle, h.barycentric))
 }
 
 /// Does the point of target triangle `t` at barycentric `b` lie on the border (every corner

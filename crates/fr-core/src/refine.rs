@@ -230,7 +230,7 @@ pub fn refine(
     params: &RefineParams,
     progress: Option<Progress>,
 ) -> Result<Refined> {
-    let pair: Pairing = if params.border_feet_only { pair_off_border } else { pair };
+    let surface_pair: Pairing = if params.border_feet_only { pair_off_border } else { pair };
     let diag = target.mesh.bounds().diagonal();
     let cos_min = params.max_normal_angle.cos();
     let tps_gates = Gates { distance_abs: params.max_distance * diag, cos_min, reject_border: params.reject_border };
@@ -248,14 +248,14 @@ pub fn refine(
     let smoother = OffsetSmoother::new(source, &x, anchors, params.surface_smoothing * source.bounds().diagonal());
     let mut last_pairs = Vec::new();
     for _ in 0..params.projection_passes {
-        let (pairs, stage) = surface_pass(source, &mut x, (target, pair), &gates, &smoother, params.smoothing_iterations);
+        let (pairs, stage) = surface_pass(source, &mut x, (target, surface_pair), &gates, &smoother, params.smoothing_iterations);
         stages.push(stage);
         last_pairs = pairs;
         tick(stages.len());
     }
     if params.snap {
         let normals = source.vertex_normals_at(&x);
-        let pairs: Vec<Pair> = x.par_iter().zip(&normals).map(|(&p, &n)| pair(p, n, target, &gates)).collect();
+        let pairs: Vec<Pair> = x.par_iter().zip(&normals).map(|(&p, &n)| surface_pair(p, n, target, &gates)).collect();
         let mut stage = tally("snap", None, &pairs);
         let before = x.clone();
         for (xi, p) in x.iter_mut().zip(&pairs) {
@@ -270,7 +270,7 @@ pub fn refine(
     }
     if last_pairs.is_empty() {
         let normals = source.vertex_normals_at(&x);
-        last_pairs = x.par_iter().zip(&normals).map(|(&p, &n)| pair(p, n, target, &gates)).collect();
+        last_pairs = x.par_iter().zip(&normals).map(|(&p, &n)| surface_pair(p, n, target, &gates)).collect();
     }
     Ok(Refined { positions: x, tps: last_tps, tps_positions, last_pairs, stages })
 }
@@ -322,13 +322,13 @@ fn tps_stages(
 fn surface_pass(
     source: &Mesh,
     x: &mut [DVec3],
-    (target, pair): (&SurfaceTarget, Pairing),
+    (target, surface_pair): (&SurfaceTarget, Pairing),
     gates: &Gates,
     smoother: &OffsetSmoother,
     iterations: usize,
 ) -> (Vec<Pair>, RefineStage) {
     let normals = source.vertex_normals_at(x);
-    let pairs: Vec<Pair> = x.par_iter().zip(&normals).map(|(&p, &n)| pair(p, n, target, gates)).collect();
+    let pairs: Vec<Pair> = x.par_iter().zip(&normals).map(|(&p, &n)| surface_pair(p, n, target, gates)).collect();
     let mut stage = tally("surface", None, &pairs);
     let measured: Vec<Option<f64>> = pairs
         .iter()
