@@ -86,6 +86,13 @@ pub struct BasisParams {
     pub max_iterations: usize,
     /// Stop when the correspondence RMSE changes by less than this fraction. Default 1e-3.
     pub rmse_epsilon: f64,
+    /// Once relaxed, stop when the RMSE has not fallen below its best (since relaxing) by
+    /// `rmse_epsilon` for this many iterations: the pairs cycle (on a real scan, samples at a
+    /// lip or a nostril flip between sides), so the RMSE never settles and every further step only
+    /// moves between equally good fits. 0: off. Default 5. On the Lee Perry-Smith scan the RMSE
+    /// wandered within 2 % of its relaxed value from iteration 20 to the cap of 80 (0.8 s of a
+    /// 2 s registration).
+    pub stall_iterations: usize,
     /// Dimensionless Tikhonov weight μ / (tr(A_cᵀWA_c) / K) on the coefficients at the end.
     /// Default 1e-3.
     pub regularization: f64,
@@ -122,6 +129,7 @@ impl Default for BasisParams {
             samples: 1500,
             max_iterations: 80,
             rmse_epsilon: 1e-3,
+            stall_iterations: 5,
             regularization: 1e-3,
             initial_regularization: 1.0,
             regularization_decay: 0.7,
@@ -142,6 +150,8 @@ impl Default for BasisParams {
 pub enum BasisStop {
     /// The RMSE stopped changing.
     Converged,
+    /// Relaxed, the RMSE made no new best for `stall_iterations` iterations.
+    Stalled,
     /// `max_iterations` ran.
     MaxIterations,
 }
@@ -192,7 +202,7 @@ pub fn fit_basis(
     let mut stop = BasisStop::MaxIterations;
     let mut iterations = 0;
     let mut accepted = 0;
-    let mut prev = f64::INFINITY;
+    let mut stopping = Stopping::new(params);
     for it in 0..params.max_iterations.max(1) {
         let shape = basis.apply(&source.positions, &c);
         let model: Vec<DVec3> = shape.iter().map(|&p| s.apply(p)).collect();
@@ -220,11 +230,10 @@ pub fn fit_basis(
             return Err(Error::numerical("shape basis fit", format!("only {accepted} of {n_s} samples found the target surface")));
         }
         let relaxed = params.initial_regularization * params.regularization_decay.powi(it as i32) <= params.regularization;
-        if relaxed && (prev - r).abs() <= params.rmse_epsilon * r {
-            stop = BasisStop::Converged;
+        if let Some(why) = stopping.next(r, relaxed) {
+            stop = why;
             break;
         }
-        prev = r;
         used.extend(landmarks.iter().map(|&(v, q, w)| (v, inv.apply(q), DVec3::ZERO, w * params.landmark_weight)));
 
         let (mut n, mut rhs) = normal_equations(basis, &shape, &used, cen);
@@ -248,6 +257,41 @@ pub fn fit_basis(
         s = s.then_after(&similarity_step(&step, k, cen));
     }
     Ok(BasisFit { names: basis.names.clone(), coefficients: c, target_from_source: s, iterations, stop, accepted, samples: n_s, rmse_abs: rmse })
+}
+
+/// The basis fit's stopping rule over its correspondence RMSEs, one per iteration: once relaxed,
+/// `Converged` when the RMSE changed by at most `rmse_epsilon` (relative) since the iteration
+/// before, `Stalled` when it made no new best (by `rmse_epsilon`, since relaxing) for
+/// `stall_iterations` iterations.
+struct Stopping {
+    epsilon: f64,
+    stall_iterations: usize,
+    prev: f64,
+    best: f64,
+    since_best: usize,
+}
+
+impl Stopping {
+    fn new(params: &BasisParams) -> Stopping {
+        Stopping { epsilon: params.rmse_epsilon, stall_iterations: params.stall_iterations, prev: f64::INFINITY, best: f64::INFINITY, since_best: 0 }
+    }
+
+    /// Takes this iteration's RMSE `r`; `Some` when the fit stops here.
+    fn next(&mut self, r: f64, relaxed: bool) -> Option<BasisStop> {
+        let prev = std::mem::replace(&mut self.prev, r);
+        if !relaxed {
+            return None;
+        }
+        if (prev - r).abs() <= self.epsilon * r {
+            return Some(BasisStop::Converged);
+        }
+        if r < self.best * (1.0 - self.epsilon) {
+            (self.best, self.since_best) = (r, 0);
+            return None;
+        }
+        self.since_best += 1;
+        (self.stall_iterations > 0 && self.since_best >= self.stall_iterations).then_some(BasisStop::Stalled)
+    }
 }
 
 /// The Gauss-Newton normal equations `(AᵀA, Aᵀb)` of one basis-fit step. Rows: n·(…) for
@@ -307,6 +351,28 @@ mod tests {
     use super::*;
     use crate::bvh::Bvh;
     use glam::DMat3;
+
+    /// The stopping rule on hand-made RMSE sequences: it waits for relaxing, converges on a
+    /// settled RMSE, keeps going while each step sets a new best, and stops a cycling one after
+    /// `stall_iterations` iterations without one (never, with 0).
+    #[test]
+    fn stops_when_the_rmse_settles_or_cycles() {
+        let run = |seq: &[f64], relaxed_from: usize, stall: usize| {
+            let params = BasisParams { rmse_epsilon: 1e-3, stall_iterations: stall, ..Default::default() };
+            let mut s = Stopping::new(&params);
+            seq.iter().enumerate().find_map(|(i, &r)| s.next(r, i >= relaxed_from).map(|why| (i, why)))
+        };
+        // Settled, but not yet relaxed: no stop until iteration 3.
+        assert_eq!(run(&[1.0, 1.0, 1.0, 1.0], 3, 5), Some((3, BasisStop::Converged)));
+        // Falling by 10 % per step: never stops.
+        let falling: Vec<f64> = (0..30).map(|i| 0.9f64.powi(i)).collect();
+        assert_eq!(run(&falling, 0, 5), None);
+        // Cycling between two values 2 % apart: the best, 0.98, is set at iteration 1; iterations
+        // 2 to 6 make none.
+        let cycling: Vec<f64> = (0..30).map(|i| if i % 2 == 0 { 1.0 } else { 0.98 }).collect();
+        assert_eq!(run(&cycling, 0, 5), Some((6, BasisStop::Stalled)));
+        assert_eq!(run(&cycling, 0, 0), None);
+    }
 
     /// A sphere with three smooth modes: a stretch along x, a bump at the north pole, a twist.
     fn setup() -> (Mesh, ShapeBasis) {
