@@ -163,6 +163,9 @@ fn assert_aligns(what: &str, scan: Scan) {
         reg.report.warnings
     );
     assert!(e <= 0.05, "{what}: landmark median {:.2} % IOD > 5 %: wrong pose", 100.0 * e);
+    // A right pose is not called wrong (before the trimmed face check, a crop, a profile view
+    // and a coarse scan each were).
+    assert!(!reg.report.warnings.iter().any(|w| w.starts_with("alignment")), "{what}: a right pose warned about: {:?}", reg.report.warnings);
 }
 
 fn turn(axis: DVec3, angle: f64) -> Similarity {
@@ -205,19 +208,35 @@ fn cropped_scans_align() {
 }
 
 #[test]
-#[ignore = "known failure (issue 12): Lee decimated to 1.5k vertices aligns to a wrong pose (110 % IOD) without a warning; the ICT scan passes (3.9 % IOD)"]
 fn decimated_scans_align() {
     let s = scan("ict_scan").decimated(1500);
     assert!((1000..=1500).contains(&s.mesh.positions.len()), "{}", s.mesh.positions.len());
     assert_aligns("ICT scan decimated", s.transformed(&turn(DVec3::new(1.0, 0.0, 1.0), 2.5)));
-    assert_aligns("Lee decimated", scan("lee").decimated(1500).transformed(&turn(DVec3::new(0.0, 1.0, 1.0), -1.0)));
 }
 
 #[test]
-#[ignore = "known failure (issue 12): the ellipsoidal cap scores 0.236 vs 0.210 (ratio 0.89 < 0.9) and its face-check residual is 0.08 < 0.15, so no warning is raised yet"]
+#[ignore = "known failure (issue 12): Lee decimated to 1.5k vertices aligns to a wrong pose (110 % IOD); it is warned about (a_wrong_alignment_is_not_silent)"]
+fn a_decimated_head_aligns() {
+    assert_aligns("Lee decimated", scan("lee").decimated(1500).transformed(&turn(DVec3::new(0.0, 1.0, 1.0), -1.0)));
+}
+
+/// Where the alignment is wrong, the report says so: the whole Lee head decimated to 1.5k
+/// vertices (its face some 400 of them) aligns to a wrong pose, where less than 30 % of the
+/// face lands on the scan.
+#[test]
+fn a_wrong_alignment_is_not_silent() {
+    let s = scan("lee").decimated(1500).transformed(&turn(DVec3::new(0.0, 1.0, 1.0), -1.0));
+    let reg = register(&s);
+    let e = landmark_error_iod(&s, &reg);
+    let warned = reg.report.warnings.iter().any(|w| w.starts_with("alignment"));
+    eprintln!("Lee decimated: landmarks median {:.2} % IOD, score {:.3}, warnings {:?}", 100.0 * e, reg.report.alignment.score, reg.report.warnings);
+    assert!(e <= 0.05 || warned, "a wrong pose ({:.0} % IOD) without an alignment warning: {:?}", 100.0 * e, reg.report.warnings);
+}
+
+#[test]
 fn an_ambiguous_target_is_warned_about() {
-    // A smooth ellipsoidal cap has no nose, eyes or mouth: every hypothesis fits it about
-    // equally well and the alignment cannot decide.
+    // A smooth ellipsoidal cap has no nose, eyes or mouth: no pose puts much of the face on it
+    // (the best scored 0.24, right poses of real scans 0.51–0.92), and the alignment says so.
     let (pos, tri) = cap(40);
     let s = Scan { mesh: Mesh::new(pos, tri), landmarks: Vec::new() };
     let reg = register(&s);

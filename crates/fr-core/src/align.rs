@@ -84,12 +84,21 @@ pub struct AlignParams {
     /// Region radii of the face check's landmark search (as in the landmark search). Default
     /// [0.17, 0.11].
     pub check_radii: Vec<f64>,
-    /// Above this landmark shape residual of the chosen pose (see [`LandmarkCheck`]) the
-    /// alignment warns that the found landmarks are not face-shaped. Default 0.15 (right poses
-    /// measure 0.03–0.07 on the shared cases, wrong ones 0.08–0.5).
+    /// Above this landmark shape residual of the chosen pose (see [`LandmarkCheck`]), and
+    /// above `max_trimmed_residual` for its best three quarters, the alignment warns that the
+    /// found landmarks are not face-shaped. Default 0.15.
     pub max_shape_residual: f64,
-    /// Below this fine score the alignment warns that little of the face lands on the scan.
-    /// Default 0.15.
+    /// The same for the trimmed residual ([`LandmarkCheck::trimmed_residual`]): both must be
+    /// exceeded, so a right pose whose outer landmarks the scan does not show (a crop, a
+    /// profile view, a coarse scan) is not called wrong. Default 0.07: right poses measured
+    /// 0.010–0.043 trimmed (shared cases, the alignment tests' turned, scaled, cropped,
+    /// decimated and ±45° scans), while four of them measured 0.21–0.28 untrimmed and were
+    /// warned about; the wrong contenders that exceed 0.15 untrimmed measured 0.074–0.151.
+    pub max_trimmed_residual: f64,
+    /// Below this fine score (the share of the source face's sample within `inlier_distance`
+    /// of the scan) the alignment warns that little of the face lands on the scan. Default
+    /// 0.3: right poses scored 0.51–0.92 on the same scans; a featureless cap 0.24 and the
+    /// wrong pose a 1.5k-vertex Lee head settles on 0.22.
     pub min_score: f64,
 }
 
@@ -120,7 +129,8 @@ impl Default for AlignParams {
             check_landmarks: 12,
             check_radii: vec![0.17, 0.11],
             max_shape_residual: 0.15,
-            min_score: 0.15,
+            max_trimmed_residual: 0.07,
+            min_score: 0.3,
         }
     }
 }
@@ -302,6 +312,10 @@ pub struct LandmarkCheck {
     /// RMS residual of the best similarity from the source configuration to the found one: a
     /// face-shaped answer is small (identity and expression only), a wrong pose distorts it.
     pub shape_residual: f64,
+    /// The same over the best three quarters of the landmarks (fitted again to them): a wrong
+    /// pose distorts most of the configuration, a right one whose outer landmarks the scan does
+    /// not show only those.
+    pub trimmed_residual: f64,
     /// Median distance the search moved the landmarks from where the pose put them.
     pub moved: f64,
 }
@@ -565,10 +579,17 @@ fn landmark_check(source: &Mesh, landmarks: &[u32], t: &Similarity, target: &Ali
     let c = from.iter().copied().sum::<DVec3>() / from.len() as f64;
     let radius = (from.iter().map(|p| p.distance_squared(c)).sum::<f64>() / from.len() as f64).sqrt().max(f64::MIN_POSITIVE);
     let fit = rigid::umeyama(&from, &found, None).ok()?;
-    let rms = (from.iter().zip(&found).map(|(a, b)| fit.apply(*a).distance_squared(*b)).sum::<f64>() / from.len() as f64).sqrt();
+    let rms_of =
+        |fit: &Similarity, pairs: &[(DVec3, DVec3)]| (pairs.iter().map(|(a, b)| fit.apply(*a).distance_squared(*b)).sum::<f64>() / pairs.len() as f64).sqrt();
+    let mut pairs: Vec<(DVec3, DVec3)> = from.iter().copied().zip(found.iter().copied()).collect();
+    let rms = rms_of(&fit, &pairs);
+    pairs.sort_by(|a, b| fit.apply(a.0).distance_squared(a.1).total_cmp(&fit.apply(b.0).distance_squared(b.1)));
+    pairs.truncate((3 * pairs.len()).div_ceil(4));
+    let (kept_from, kept_found): (Vec<DVec3>, Vec<DVec3>) = pairs.iter().copied().unzip();
+    let trimmed = rigid::umeyama(&kept_from, &kept_found, None).map_or(rms, |f| rms_of(&f, &pairs));
     let mut moved: Vec<f64> = from.iter().zip(&found).map(|(a, b)| a.distance(*b)).collect();
     moved.sort_by(f64::total_cmp);
-    Some(LandmarkCheck { count: from.len(), shape_residual: rms / radius, moved: moved[moved.len() / 2] / radius })
+    Some(LandmarkCheck { count: from.len(), shape_residual: rms / radius, trimmed_residual: trimmed / radius, moved: moved[moved.len() / 2] / radius })
 }
 
 /// Picks the winner among the scored candidates (best score first): the best score, unless a
@@ -619,10 +640,10 @@ fn decide(candidates: &mut [Candidate], search: &Search, params: &AlignParams) -
             ));
         }
     }
-    if let Some(l) = candidates[winner].landmarks.filter(|l| l.shape_residual > params.max_shape_residual) {
+    if let Some(l) = candidates[winner].landmarks.filter(|l| l.shape_residual > params.max_shape_residual && l.trimmed_residual > params.max_trimmed_residual) {
         warnings.push(format!(
-            "alignment: the landmarks searched from the chosen pose do not have the source's configuration (shape residual {:.3} > {:.3}): the pose may be wrong — give --tgt-landmarks",
-            l.shape_residual, params.max_shape_residual
+            "alignment: the landmarks searched from the chosen pose do not have the source's configuration (shape residual {:.3} > {:.3}, {:.3} > {:.3} for its best three quarters): the pose may be wrong — give --tgt-landmarks",
+            l.shape_residual, params.max_shape_residual, l.trimmed_residual, params.max_trimmed_residual
         ));
     }
     if candidates[winner].score < params.min_score {
