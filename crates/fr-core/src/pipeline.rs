@@ -80,8 +80,9 @@ pub struct RegisterParams {
     /// cuts the correspondence error (median 0.198 → 0.144 % D on ict_remesh_noisy/001, 0.322 →
     /// 0.259 and 0.383 → 0.325 on the cropped ones, their p90 from 0.99 / 1.81 to 0.56 / 0.53),
     /// but the errors it removes were the ones the quality's confidence ranked, and what is left
-    /// it does not (`../shared/eval/quality.py`: Spearman 0.58 → 0.40, below the 0.5 the quality
-    /// issue fixes); on by default once the confidence is recalibrated to it.
+    /// it ranks less well (`../shared/eval/quality.py`: Spearman 0.608 → 0.491, least/most
+    /// confident 4.83 → 2.75×, below the 0.5 and 3× the quality issue fixes); on by default
+    /// once the confidence ranks what is left.
     pub off_scan_landmarks_at_model: bool,
 }
 

@@ -46,7 +46,7 @@
 //! gate relative to D):
 //!
 //! ```text
-//! σᵢ = σ_fit · (1 + (rᵢ + oᵢ) / R + min(dᵢ, g_p) / g_p + exp(−eᵢ / W))
+//! σᵢ = σ_fit · (1 + (rᵢ + oᵢ) / R + min(dᵢ, g_p) / g_p + exp(−eᵢ / W)) · tᵢ
 //! ```
 //!
 //! - `σ_fit`: the fit's own scale of misfit, the median surface error *before* the final
@@ -66,6 +66,19 @@
 //!   diagonal; 0 outside it): a vertex at the edge of the data is held from one side only.
 //!   `W` = [`EDGE_WIDTH`].
 //!
+//! - `tᵢ = ((λ̃ + ε) / (λᵢ + ε))²`, the tangential stability: distances to a surface pin a point
+//!   along it only where the surface's normals turn (the stability analysis of point-to-plane
+//!   ICP). `λᵢ` is the smallest eigenvalue of the mean `n nᵀ` of the source's rest normals at an
+//!   even spatial sample (about [`STABILITY_SAMPLES`] points, one per grid cell) within [`STABILITY_RADIUS`] of the
+//!   vertex: about 0 on a flat patch (a cheek, the forehead: a fit can slide there), up to ⅓
+//!   where the normals turn every way (the nose, the eyes, the mouth). `λ̃` is its median over
+//!   the source, so `tᵢ` is 1 at a typical vertex; ε = [`STABILITY_EPSILON`]. On the shared
+//!   cases (`../shared/eval/quality.py`) it raised the Spearman correlation of (1 − confidence)
+//!   with the true error from 0.579 to 0.608 and the least/most confident ratio from 4.10 to
+//!   4.83; within single cases it rose on 6 of the 9 (ict_remesh_noisy/000 0.22 → 0.42,
+//!   ict_scan_cropped/000 0.40 → 0.67) and fell on 2 (ict_remesh_noisy/001 0.56 → 0.29,
+//!   ict_scan_expr/000 0.56 → 0.50).
+//!
 //! `cᵢ` falls monotonically with each of them. Everything is deterministic (no randomness, no
 //! thread-count dependence).
 
@@ -82,7 +95,7 @@ use crate::correspondence::{Gates, Pair, SurfaceTarget, pair};
 use crate::landmarks::LandmarkMatch;
 use crate::metrics::{self, ErrorStats};
 use crate::refine::RefineParams;
-use crate::spatial::PointTree;
+use crate::spatial::{PointTree, voxel_subsample};
 
 /// Where a fitted vertex's position comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -164,6 +177,10 @@ pub struct VertexQuality {
     /// (`None` without landmarks).
     #[serde(skip)]
     pub landmark_distance: Vec<Option<f64>>,
+    /// Tangential stability `λᵢ` (module docs): the smallest eigenvalue of the mean `n nᵀ` of
+    /// the source's rest normals around the vertex, in [0, ⅓].
+    #[serde(skip)]
+    pub stability: Vec<f64>,
     /// Correspondence uncertainty `σᵢ` (module docs), relative to D.
     #[serde(skip)]
     pub uncertainty: Vec<f64>,
@@ -292,6 +309,14 @@ pub const LANDMARK_REACH: f64 = 0.05;
 pub const EDGE_WIDTH: f64 = 0.01;
 /// Least `σ_fit` (relative to D): below it a fit's distance to the scan is sampling noise.
 pub const SIGMA_FIT_FLOOR: f64 = 1e-4;
+/// The tangential stability's neighbourhood (module docs), relative to the source diagonal:
+/// about a facial feature's size.
+pub const STABILITY_RADIUS: f64 = 0.06;
+/// The tangential stability's even spatial sample of the source (at most this many points).
+pub const STABILITY_SAMPLES: usize = 2000;
+/// ε of the tangential stability (module docs): from a flat patch to the most curved place
+/// the uncertainty changes by at most ((⅓ + ε) / ε)² ≈ 4.5.
+pub const STABILITY_EPSILON: f64 = 0.3;
 
 /// Measures provenance, confidence, regions and the headline of a fit. `refine` gives the
 /// gates (its projection and TPS gates, normal angle, border rule), `face_gate` the face-area
@@ -307,6 +332,8 @@ pub fn assess(input: &QualityInput, refine: &RefineParams, face_gate: f64, warni
     let pre = pre_projection_distances(input, refine, diag);
     let edge = edge_distances(input.source, &nb, &provenance, src_diag);
     let landmark_distance = landmark_distances(input.source, input.landmarks, src_diag);
+    let stability = tangential_stability(input.source, src_diag);
+    let typical = median(&mut stability.clone());
     let before = metrics::surface_error(input.pre_projection, t.bvh, &t.mesh.triangles, t.border, face_gate, diag).stats;
     let g_p = refine.projection_max_distance.max(f64::MIN_POSITIVE);
     let sigma_fit = before.median.max(SIGMA_FIT_FLOOR);
@@ -315,15 +342,44 @@ pub fn assess(input: &QualityInput, refine: &RefineParams, face_gate: f64, warni
             let outside = edge[i].map_or(1.0, |e| (-e).max(0.0));
             let inside = edge[i].map_or(0.0, |e| e.max(0.0));
             let r = landmark_distance[i].unwrap_or(0.0);
-            sigma_fit * (1.0 + (r + outside) / LANDMARK_REACH + pre[i].map_or(1.0, |d| d.min(g_p) / g_p) + (-inside / EDGE_WIDTH).exp())
+            let t = ((typical + STABILITY_EPSILON) / (stability[i] + STABILITY_EPSILON)).powi(2);
+            sigma_fit * (1.0 + (r + outside) / LANDMARK_REACH + pre[i].map_or(1.0, |d| d.min(g_p) / g_p) + (-inside / EDGE_WIDTH).exp()) * t
         })
         .collect();
     let confidence = uncertainty.iter().map(|s| 1.0 / (1.0 + (s / (0.25 * g_p)).powi(2))).collect();
-    let vertices = VertexQuality { provenance, confidence, pre_projection_distance: pre, edge_distance: edge, landmark_distance, uncertainty };
+    let vertices = VertexQuality { provenance, confidence, pre_projection_distance: pre, edge_distance: edge, landmark_distance, stability, uncertainty };
     let regions = regions(input.source, &nb, &vertices);
     let after = metrics::surface_error(input.fitted, t.bvh, &t.mesh.triangles, t.border, face_gate, diag).stats;
     let summary = summarize(input, refine, &vertices, &regions, [before, after], spacing_abs / diag.max(f64::MIN_POSITIVE), warnings);
     Quality { vertices, summary, regions }
+}
+
+/// The tangential stability `λᵢ` of every source vertex (module docs): the smallest eigenvalue
+/// of the mean `n nᵀ` over the even sample's rest normals within [`STABILITY_RADIUS`] ×
+/// `src_diag` (0 where none is: no turn, no pin).
+fn tangential_stability(source: &Mesh, src_diag: f64) -> Vec<f64> {
+    let normals = source.vertex_normals();
+    let sample = voxel_subsample(&source.positions, STABILITY_SAMPLES);
+    let tree = PointTree::new(&sample.iter().map(|&i| source.positions[i as usize]).collect::<Vec<_>>());
+    let radius = STABILITY_RADIUS * src_diag;
+    source
+        .positions
+        .par_iter()
+        .map(|&p| {
+            let near = tree.within(p, radius);
+            if near.is_empty() {
+                return 0.0;
+            }
+            let mut m = nalgebra::Matrix3::<f64>::zeros();
+            for &j in &near {
+                let n = normals[sample[j as usize] as usize];
+                let v = nalgebra::Vector3::new(n.x, n.y, n.z);
+                m += v * v.transpose();
+            }
+            let e = (m / near.len() as f64).symmetric_eigenvalues();
+            e.min().max(0.0)
+        })
+        .collect()
 }
 
 /// Provenance per vertex and the scan spacing ℓ (target units), module docs.
@@ -689,6 +745,24 @@ mod tests {
             }
         }
         Mesh::new(positions, triangles)
+    }
+
+    /// The tangential stability: 0 on a plane (every normal the same: nothing pins a point
+    /// along it), positive where a bump turns the normals, never above ⅓.
+    #[test]
+    fn a_flat_patch_is_less_stable_than_a_bump() {
+        let mut m = grid(41, -1.0, 1.0, |_, _| true);
+        let flat = tangential_stability(&m, m.bounds().diagonal());
+        assert!(flat.iter().all(|&l| l.abs() < 1e-12), "a plane: {:?}", flat.iter().cloned().fold(0.0, f64::max));
+        for p in &mut m.positions {
+            p.z = 0.3 * (-(p.x * p.x + p.y * p.y) / 0.05).exp();
+        }
+        let diag = m.bounds().diagonal();
+        let bump = tangential_stability(&m, diag);
+        let centre = m.positions.iter().position(|p| p.x.abs() < 1e-9 && p.y.abs() < 1e-9).unwrap();
+        let corner = 0;
+        assert!(bump[corner] < 1e-6, "the far corner is flat: {}", bump[corner]);
+        assert!(bump[centre] > 0.05 && bump[centre] <= 1.0 / 3.0 + 1e-12, "the bump: {}", bump[centre]);
     }
 
     /// The scan: the plane over [-1, 0.6]² (cropped at +x, +y) with a square hole around
