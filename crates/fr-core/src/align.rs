@@ -579,14 +579,16 @@ fn landmark_check(source: &Mesh, landmarks: &[u32], t: &Similarity, target: &Ali
     let c = from.iter().copied().sum::<DVec3>() / from.len() as f64;
     let radius = (from.iter().map(|p| p.distance_squared(c)).sum::<f64>() / from.len() as f64).sqrt().max(f64::MIN_POSITIVE);
     let fit = rigid::umeyama(&from, &found, None).ok()?;
-    let rms_of =
-        |fit: &Similarity, pairs: &[(DVec3, DVec3)]| (pairs.iter().map(|(a, b)| fit.apply(*a).distance_squared(*b)).sum::<f64>() / pairs.len() as f64).sqrt();
-    let mut pairs: Vec<(DVec3, DVec3)> = from.iter().copied().zip(found.iter().copied()).collect();
-    let rms = rms_of(&fit, &pairs);
-    pairs.sort_by(|a, b| fit.apply(a.0).distance_squared(a.1).total_cmp(&fit.apply(b.0).distance_squared(b.1)));
-    pairs.truncate((3 * pairs.len()).div_ceil(4));
-    let (kept_from, kept_found): (Vec<DVec3>, Vec<DVec3>) = pairs.iter().copied().unzip();
-    let trimmed = rigid::umeyama(&kept_from, &kept_found, None).map_or(rms, |f| rms_of(&f, &pairs));
+    let sq = |fit: &Similarity, i: usize| fit.apply(from[i]).distance_squared(found[i]);
+    let rms_over = |fit: &Similarity, idx: &[usize]| (idx.iter().map(|&i| sq(fit, i)).sum::<f64>() / idx.len() as f64).sqrt();
+    let mut order: Vec<usize> = (0..from.len()).collect();
+    let rms = rms_over(&fit, &order);
+    // The best three quarters by residual, refitted.
+    let residual: Vec<f64> = order.iter().map(|&i| sq(&fit, i)).collect();
+    order.sort_by(|&a, &b| residual[a].total_cmp(&residual[b]));
+    order.truncate((3 * order.len()).div_ceil(4));
+    let (kept_from, kept_found): (Vec<DVec3>, Vec<DVec3>) = order.iter().map(|&i| (from[i], found[i])).unzip();
+    let trimmed = rigid::umeyama(&kept_from, &kept_found, None).map_or(rms, |f| rms_over(&f, &order));
     let mut moved: Vec<f64> = from.iter().zip(&found).map(|(a, b)| a.distance(*b)).collect();
     moved.sort_by(f64::total_cmp);
     Some(LandmarkCheck { count: from.len(), shape_residual: rms / radius, trimmed_residual: trimmed / radius, moved: moved[moved.len() / 2] / radius })
