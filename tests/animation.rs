@@ -6,7 +6,7 @@ use std::path::Path;
 
 use fr_core::animation::{self, FoldLayout, Method, RegionSet, RetargetParams, ScaleMode, TrainParams};
 use fr_core::io;
-use fr_core::pipeline::{self, InputNames, RegisterInput, RegisterParams};
+use fr_core::pipeline::Mode;
 use fr_tests::assets;
 use glam::{DMat3, DVec3};
 
@@ -93,17 +93,16 @@ fn gt_transform(case: &Path) -> (f64, DMat3) {
 fn retargeting_expression_blendshapes_onto_a_fitted_case() {
     let src_path = assets().join("ict_face/ict_face_neutral.obj");
     let source = io::read_mesh(&src_path, &io::Limits::default()).unwrap();
-    let sl = io::read_source_landmarks(assets().join("ict_face/landmarks.json")).unwrap();
     let ms = io::read_glb_morph_targets(assets().join("ict_face/ict_face_expressions.glb"), &io::Limits::default()).unwrap();
     let case = assets().join("cases/ict_remesh_fullrot_expr/case_000");
-    let target = io::read_mesh(case.join("target.obj"), &io::Limits::default()).unwrap();
-    let input = RegisterInput { source: &source, source_landmarks: &sl, target: &target, target_landmarks: None, names: InputNames::default() };
-    let reg = pipeline::register(&input, &RegisterParams::default(), None).unwrap();
+    // Registered as `fr register` does by default: with the built-in prior.
+    let reg =
+        fr_tests::register_as(&src_path, &assets().join("ict_face/landmarks.json"), &case.join("target.obj"), None, fr_tests::Basis::Prior, Mode::Refined);
     let (s, rot) = gt_transform(&case);
     let gt: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(case.join("gt.json")).unwrap()).unwrap();
     let covered: Vec<usize> = gt["covered_source_vertices"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
-    let measure = |scale: ScaleMode| -> (f64, f64) {
-        let (out, _) = animation::retarget(&source, &reg.fitted, &ms.deltas, &RetargetParams { scale, ..Default::default() }).unwrap();
+    let measure = |params: &RetargetParams| -> (f64, f64) {
+        let (out, _) = animation::retarget(&source, &reg.fitted, &ms.deltas, params).unwrap();
         let (mut e, mut d, mut per) = (0.0, 0.0, Vec::new());
         for (k, delta) in ms.deltas.iter().enumerate() {
             let (mut ek, mut dk) = (0.0, 0.0);
@@ -120,8 +119,10 @@ fn retargeting_expression_blendshapes_onto_a_fitted_case() {
         }
         (e / d, per.iter().sum::<f64>() / per.len() as f64)
     };
-    let (jac, jac_per) = measure(ScaleMode::Jacobian);
-    let (none, none_per) = measure(ScaleMode::None);
+    let (jac, jac_per) = measure(&RetargetParams::default());
+    let (none, none_per) = measure(&RetargetParams { scale: ScaleMode::None, ..Default::default() });
+    let pose = reg.report.basis_fit.as_ref().expect("the built-in prior ran").target_from_source;
+    let (prior, prior_per) = measure(&RetargetParams { scale: ScaleMode::Prior, prior_pose: Some(pose), ..Default::default() });
     eprintln!(
         "retargeting 53 blendshapes onto fr's fit of ict_remesh_fullrot_expr/case_000 (s = {s:.3}): error / delta magnitude: jacobian {:.2} % (per-blendshape mean {:.2} %), none {:.1} % (per-blendshape mean {:.1} %)",
         100.0 * jac,
@@ -129,6 +130,12 @@ fn retargeting_expression_blendshapes_onto_a_fitted_case() {
         100.0 * none,
         100.0 * none_per
     );
+    eprintln!("  prior-fit similarity {:.2} % (per-blendshape mean {:.2} %; scale {:.4})", 100.0 * prior, 100.0 * prior_per, pose.scale);
     assert!(jac <= 0.10 && jac_per <= 0.10, "jacobian retargeting error {:.2} % > 10 %", 100.0 * jac);
     assert!(jac < none);
+    // The case is sampled from the ICT model, whose identity modes the prior spans: the prior
+    // fit's similarity is the case's own up to the fit's error, which was 0.3 % (scale 1.080
+    // against 1.078). 2 % allows a fit a few times worse, and still fails a Jacobian-like map.
+    assert!(prior <= 0.02 && prior_per <= 0.02, "prior-scaled retargeting error {:.2} % > 2 %", 100.0 * prior);
+    assert!(prior < jac);
 }

@@ -41,6 +41,12 @@ pub enum ScaleArg {
     None,
     /// The displacement mapped by the registration's deformation Jacobian at each vertex.
     Jacobian,
+    /// The displacement mapped by the rotation and scale of the registration's prior fit (from
+    /// its report): identity and expression are additive, so expressions do not stretch with
+    /// the face's proportions.
+    Prior,
+    /// `prior` when the registration's report has a prior fit, `jacobian` otherwise.
+    Auto,
 }
 
 /// Arguments of `fr train-markers`.
@@ -122,8 +128,12 @@ pub struct RetargetArgs {
     #[arg(long, value_name = "OUT.glb")]
     pub out: PathBuf,
     /// Displacement mapping.
-    #[arg(long, value_enum, default_value_t = ScaleArg::Jacobian)]
+    #[arg(long, value_enum, default_value_t = ScaleArg::Auto)]
     pub scale: ScaleArg,
+    /// The registration's report (`fr register`'s report.json), for the prior fit's similarity;
+    /// default: report.json beside FITTED, when there is one.
+    #[arg(long, value_name = "REPORT.json")]
+    pub registration: Option<PathBuf>,
     /// Also write every retargeted frame (or, for a GLB without animation, every target at
     /// weight 1) as OBJ into this folder.
     #[arg(long, value_name = "DIR")]
@@ -427,6 +437,7 @@ struct RetargetCliReport<'a> {
     textured: bool,
     obj_frames: Vec<String>,
     retarget: &'a animation::RetargetReport,
+    scaling: &'a io::RetargetScaling,
     read_seconds: f64,
     write_seconds: f64,
     total_seconds: f64,
@@ -436,7 +447,9 @@ struct RetargetCliReport<'a> {
 pub fn retarget(args: &RetargetArgs, started: Instant) -> Result<()> {
     check_fps(args.fps)?;
     let rp = report_path(&args.out);
-    check_outputs(&[&args.out, &rp], &[&args.src, &args.registered, &args.anim])?;
+    let mut inputs = vec![args.src.as_path(), args.registered.as_path(), args.anim.as_path()];
+    inputs.extend(args.registration.as_deref());
+    check_outputs(&[&args.out, &rp], &inputs)?;
     let t_read = Instant::now();
     let limits = io::Limits::default();
     let src = io::read_mesh(&args.src, &limits)?;
@@ -462,7 +475,18 @@ pub fn retarget(args: &RetargetArgs, started: Instant) -> Result<()> {
     }
     let texture = if fitted.uv.is_some() { texture_of(&fitted)? } else { None };
     let read_seconds = t_read.elapsed().as_secs_f64();
-    let params = RetargetParams { scale: if args.scale == ScaleArg::Jacobian { ScaleMode::Jacobian } else { ScaleMode::None }, ..Default::default() };
+    let requested = match args.scale {
+        ScaleArg::None => Some(ScaleMode::None),
+        ScaleArg::Jacobian => Some(ScaleMode::Jacobian),
+        ScaleArg::Prior => Some(ScaleMode::Prior),
+        ScaleArg::Auto => None,
+    };
+    let report_source = match &args.registration {
+        Some(p) => io::ReportSource::Named(p),
+        None => io::ReportSource::Beside(&args.registered),
+    };
+    let scaling = io::retarget_scaling(requested, report_source, src.positions.len())?;
+    let params = RetargetParams { scale: scaling.mode, prior_pose: scaling.prior_pose, ..Default::default() };
     let (fields, rreport) = animation::retarget(&src, &fitted, &frames.fields, &params)?;
     let t_write = Instant::now();
     create_parent(&args.out)?;
@@ -498,6 +522,7 @@ pub fn retarget(args: &RetargetArgs, started: Instant) -> Result<()> {
         textured: texture.is_some(),
         obj_frames,
         retarget: &rreport,
+        scaling: &scaling,
         read_seconds,
         write_seconds,
         total_seconds: started.elapsed().as_secs_f64(),
@@ -513,6 +538,9 @@ pub fn retarget(args: &RetargetArgs, started: Instant) -> Result<()> {
             rreport.jacobian_scale_mean,
             args.out.display()
         );
+        if let Some(note) = &scaling.note {
+            eprintln!("fr: note: jacobian scaling, not the prior fit's: {note}");
+        }
     }
     Ok(())
 }

@@ -125,6 +125,61 @@ fn retarget_glb_and_obj_frames_with_texture() {
 }
 
 #[test]
+fn retarget_scales_by_the_prior_fit_of_the_registrations_report() {
+    let d = scratch("retarget_prior");
+    let (src, glb, _, _) = ict_anim();
+    let case = assets().join("cases/ict_remesh_fullrot_expr/case_000");
+    let source = io::read_mesh(&src, &io::Limits::default()).unwrap();
+    let reg = d.join("reg");
+    std::fs::create_dir_all(&reg).unwrap();
+    let fitted = reg.join("registered.obj");
+    io::write_obj(&fitted, &source.with_positions(io::read_mesh(case.join("gt_registered.obj"), &io::Limits::default()).unwrap().positions), None).unwrap();
+    // Without a report beside it: auto is the Jacobian, and says why; `prior` is refused.
+    let out = d.join("auto.glb");
+    ok(&fr(&["retarget", "--quiet", "--src", s(&src), "--registered", s(&fitted), "--anim", s(&glb), "--out", s(&out)]));
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("auto.report.json")).unwrap()).unwrap();
+    assert_eq!(r["scaling"]["mode"], "jacobian");
+    assert_eq!(r["scaling"]["requested"], "auto");
+    assert!(r["scaling"]["note"].as_str().unwrap().contains("no registration report"));
+    let refused = d.join("refused.glb");
+    expect_bad(
+        &["retarget", "--src", s(&src), "--registered", s(&fitted), "--anim", s(&glb), "--out", s(&refused), "--scale", "prior"],
+        &["registered.obj", "report.json"],
+        &refused,
+    );
+    // A registration's report beside it (as `fr register --out reg` leaves it): the prior fit's
+    // similarity maps every displacement, exactly.
+    let report = |n: usize| {
+        format!(
+            r#"{{"registration": {{"source_vertices": {n}, "basis_fit": {{"target_from_source": {{"scale": 1.5, "rotation": [[0, -1, 0], [1, 0, 0], [0, 0, 1]], "translation": [0, 0, 0]}}}}}}}}"#
+        )
+    };
+    std::fs::write(reg.join("report.json"), report(9409)).unwrap();
+    let out = d.join("prior.glb");
+    ok(&fr(&["retarget", "--quiet", "--src", s(&src), "--registered", s(&fitted), "--anim", s(&glb), "--out", s(&out)]));
+    validate_gltf(&out);
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("prior.report.json")).unwrap()).unwrap();
+    assert_eq!(r["scaling"]["mode"], "prior");
+    assert_eq!(r["retarget"]["scale"], "prior");
+    let src_ms = io::read_glb_morph_targets(&glb, &io::Limits::default()).unwrap();
+    let ms = io::read_glb_morph_targets(&out, &io::Limits::default()).unwrap();
+    for (a, b) in ms.deltas.iter().zip(&src_ms.deltas) {
+        for (x, y) in a.iter().zip(b) {
+            let want = 1.5 * DVec3::new(-y.y, y.x, y.z);
+            assert!(x.distance(want) <= 1e-5 * (1.0 + want.length()), "{x} vs {want}"); // f32 in the GLB
+        }
+    }
+    // A report of another source, named: refused, naming it; nothing written.
+    let other = d.join("other_report.json");
+    std::fs::write(&other, report(12)).unwrap();
+    expect_bad(
+        &["retarget", "--src", s(&src), "--registered", s(&fitted), "--anim", s(&glb), "--out", s(&refused), "--registration", s(&other)],
+        &["other_report.json", "12 vertices"],
+        &refused,
+    );
+}
+
+#[test]
 fn bad_input_is_refused_with_exit_code_2() {
     let d = scratch("bad");
     let (src, glb, regions, markers) = ict_anim();

@@ -24,6 +24,15 @@
 //! (scale *and* rotation) and its smooth non-rigid part, but not the vertex-level noise of a
 //! dense refinement, which per-vertex deformation gradients would amplify.
 //!
+//! Or as `P'ᵢ = P'_rest + s R dᵢ` ([`ScaleMode::Prior`]), `s R` the rotation and scale of the
+//! registration's prior fit ([`crate::basis`]): what is left of the source-to-scan map once the
+//! prior's identity modes have explained the face's shape. In a linear face model (ICT, FLAME,
+//! the Basel model) identity and expression are additive, so an expression's displacement does
+//! not stretch with the face's proportions; the Jacobian does stretch it, by the proportions the
+//! identity gives and by the fit's slide at the periphery. On the seven shared ICT cases with
+//! an expression the Jacobian's error is 5.9–17.2 % of the true delta, the prior fit's
+//! similarity's 0.3–1.6 %.
+//!
 //! **Data** (`data`, re-exported here): the region, marker, trajectory and morph-animation
 //! types with their file-level checks; [`crate::io`] reads and writes them.
 
@@ -902,6 +911,9 @@ pub enum ScaleMode {
     /// `P'ᵢ = P'_rest + Jᵢ dᵢ`, Jᵢ the registration's deformation Jacobian at vertex i. Default.
     #[default]
     Jacobian,
+    /// `P'ᵢ = P'_rest + s R dᵢ`, `s R` the registration's prior-fit similarity
+    /// ([`RetargetParams::prior_pose`]; module docs).
+    Prior,
 }
 
 /// Retargeting parameters.
@@ -919,11 +931,16 @@ pub struct RetargetParams {
     /// remeshed case with two expressions: 7.3 % error at λ = 1, 8.6 % at 0.1, 13 % at 1e-3
     /// (400 samples) — see tests/animation.rs.
     pub regularization: f64,
+    /// [`ScaleMode::Prior`]: the registration's prior fit, source → target (its translation is
+    /// not used: displacements are vectors). Set by the caller from the registration (the
+    /// report's `basis_fit.target_from_source`), never read from a configuration file.
+    #[serde(skip)]
+    pub prior_pose: Option<crate::rigid::Similarity>,
 }
 
 impl Default for RetargetParams {
     fn default() -> Self {
-        RetargetParams { scale: ScaleMode::Jacobian, samples: 100, regularization: 1.0 }
+        RetargetParams { scale: ScaleMode::Jacobian, samples: 100, regularization: 1.0, prior_pose: None }
     }
 }
 
@@ -938,7 +955,8 @@ pub struct RetargetReport {
     pub vertices: usize,
     /// TPS samples (0 without Jacobian scaling).
     pub samples: usize,
-    /// Mean of the Jacobians' cube-root determinant (the local scale factor), min and max.
+    /// Mean of the Jacobians' cube-root determinant (the local scale factor), min and max
+    /// (with the prior scaling: its scale s at every vertex).
     pub jacobian_scale_mean: f64,
     /// Smallest local scale.
     pub jacobian_scale_min: f64,
@@ -964,6 +982,19 @@ pub fn deformation_jacobians(src: &[DVec3], fitted: &[DVec3], params: &RetargetP
     let tps = Tps::fit(&s, &d, params.regularization.max(0.0) * diag)?;
     let res = s.iter().zip(&d).map(|(a, b)| tps.apply(*a).distance(*b)).sum::<f64>() / s.len().max(1) as f64;
     Ok((tps.jacobians(src), res, idx.len()))
+}
+
+/// A prior fit's similarity as retargeting uses it: a proper rotation and a finite positive scale.
+fn check_pose(pose: &crate::rigid::Similarity) -> Result<()> {
+    let r = pose.rotation;
+    let off = (r.transpose() * r - DMat3::IDENTITY).to_cols_array().iter().fold(0.0f64, |a, x| a.max(x.abs()));
+    if !(pose.scale.is_finite() && pose.scale > 0.0) {
+        return Err(Error::input("retarget", format!("the prior fit's scale {} is not a finite positive number", pose.scale)));
+    }
+    if !(off <= 1e-6 && r.determinant() > 0.0) {
+        return Err(Error::input("retarget", "the prior fit's rotation is not a proper rotation (orthonormal, determinant +1)"));
+    }
+    Ok(())
 }
 
 /// Retargets displacement fields of the source onto the fitted model (same topology): returns
@@ -994,6 +1025,15 @@ pub fn retarget(src: &Mesh, fitted: &Mesh, fields: &[Vec<DVec3>], params: &Retar
             report.jacobian_scale_min = scales.iter().cloned().fold(f64::INFINITY, f64::min);
             report.jacobian_scale_max = scales.iter().cloned().fold(0.0, f64::max);
             fields.par_iter().map(|f| f.iter().zip(&j).map(|(d, m)| *m * *d).collect()).collect()
+        }
+        ScaleMode::Prior => {
+            let pose = params
+                .prior_pose
+                .ok_or_else(|| Error::input("retarget", "the prior scaling needs the registration's prior fit (its similarity), and none was given"))?;
+            check_pose(&pose)?;
+            let m = pose.rotation * pose.scale;
+            (report.jacobian_scale_mean, report.jacobian_scale_min, report.jacobian_scale_max) = (pose.scale, pose.scale, pose.scale);
+            fields.par_iter().map(|f| f.iter().map(|d| m * *d).collect()).collect()
         }
     };
     report.seconds = t0.elapsed().as_secs_f64();
@@ -1145,6 +1185,35 @@ mod tests {
         assert!((rep.jacobian_scale_mean - 1.7).abs() < 1e-6, "{rep:?}");
         for (o, f) in out.iter().zip(&train_f) {
             assert!(o.iter().zip(f).all(|(a, b)| a.distance(r * *b) < 1e-6));
+        }
+    }
+
+    #[test]
+    fn the_prior_scaling_maps_by_the_prior_fits_similarity_and_ignores_the_fits_stretch() {
+        let m = grid(6, 6);
+        // A fitted copy stretched ×2 along x (proportions the Jacobian would carry) and turned.
+        let turn = DMat3::from_rotation_y(0.4);
+        let fitted = m.with_positions(m.positions.iter().map(|&p| turn * DVec3::new(2.0 * p.x, p.y, p.z)).collect());
+        let fields = vec![m.positions.iter().map(|&p| DVec3::new(0.1, -0.2, 0.3) + 0.01 * p).collect::<Vec<_>>()];
+        let pose = crate::rigid::Similarity { rotation: turn, translation: DVec3::new(5.0, 6.0, 7.0), scale: 1.5 };
+        let params = RetargetParams { scale: ScaleMode::Prior, prior_pose: Some(pose), ..Default::default() };
+        let (out, rep) = retarget(&m, &fitted, &fields, &params).unwrap();
+        assert_eq!(rep.scale, ScaleMode::Prior);
+        assert_eq!(rep.jacobian_scale_mean, 1.5);
+        for (o, d) in out[0].iter().zip(&fields[0]) {
+            assert!(o.distance(1.5 * (turn * *d)) < 1e-12, "{o} vs {}", 1.5 * (turn * *d));
+        }
+        // Without a pose, or with one that is not a similarity: an error, not a guess.
+        let none = RetargetParams { scale: ScaleMode::Prior, ..Default::default() };
+        assert!(retarget(&m, &fitted, &fields, &none).unwrap_err().to_string().contains("prior fit"));
+        for bad in [
+            crate::rigid::Similarity { scale: f64::NAN, ..pose },
+            crate::rigid::Similarity { scale: -1.0, ..pose },
+            crate::rigid::Similarity { rotation: turn * 1.1, ..pose },
+            crate::rigid::Similarity { rotation: -turn, ..pose },
+        ] {
+            let p = RetargetParams { prior_pose: Some(bad), ..params.clone() };
+            assert!(retarget(&m, &fitted, &fields, &p).is_err(), "{bad:?} accepted");
         }
     }
 }

@@ -9,7 +9,7 @@ use numpy::PyArray3;
 use numpy::PyArrayMethods;
 use pyo3::prelude::*;
 
-use crate::{Dtype, bad, check_array, fields_array, load_mesh, mesh_arg, raise};
+use crate::{Dtype, MeshArg, bad, check_array, fields_array, load_mesh, mesh_arg, raise};
 
 /// The result of `fr.retarget`.
 #[pyclass(module = "fr._fr", frozen)]
@@ -19,6 +19,7 @@ pub struct Retargeted {
     fields: Vec<Vec<DVec3>>,
     animation: Option<MorphAnimation>,
     report: RetargetReport,
+    scaling: io::RetargetScaling,
 }
 
 #[pymethods]
@@ -38,7 +39,12 @@ impl Retargeted {
     /// What retargeting measured, as JSON text.
     #[getter]
     fn report_json(&self) -> String {
-        serde_json::to_string(&self.report).unwrap_or_default()
+        // `fr retarget`'s `retarget` section, with its `scaling` section added.
+        let mut v = serde_json::to_value(&self.report).unwrap_or_default();
+        if let serde_json::Value::Object(m) = &mut v {
+            m.insert("scaling".into(), serde_json::to_value(&self.scaling).unwrap_or_default());
+        }
+        v.to_string()
     }
 
     /// Writes the registered model with one morph target per displacement field (and the
@@ -56,14 +62,24 @@ impl Retargeted {
 
 /// `fr.retarget`: see `python/fr/__init__.py`.
 #[pyfunction]
-#[pyo3(signature = (src, registered, anim, scale="jacobian"))]
-pub fn retarget<'py>(py: Python<'py>, src: &Bound<'py, PyAny>, registered: &Bound<'py, PyAny>, anim: &Bound<'py, PyAny>, scale: &str) -> PyResult<Retargeted> {
+#[pyo3(signature = (src, registered, anim, scale="auto", report_json=None, report_path=None))]
+pub fn retarget<'py>(
+    py: Python<'py>,
+    src: &Bound<'py, PyAny>,
+    registered: &Bound<'py, PyAny>,
+    anim: &Bound<'py, PyAny>,
+    scale: &str,
+    report_json: Option<String>,
+    report_path: Option<PathBuf>,
+) -> PyResult<Retargeted> {
     let src = mesh_arg(py, src, "src")?;
-    let fitted = mesh_arg(py, registered, "registered")?;
-    let scale = match scale {
-        "jacobian" => ScaleMode::Jacobian,
-        "none" => ScaleMode::None,
-        other => return Err(bad(py, "scale", format!("`{other}`: expected \"jacobian\" or \"none\""))),
+    let fitted_arg = mesh_arg(py, registered, "registered")?;
+    let requested = match scale {
+        "jacobian" => Some(ScaleMode::Jacobian),
+        "none" => Some(ScaleMode::None),
+        "prior" => Some(ScaleMode::Prior),
+        "auto" => None,
+        other => return Err(bad(py, "scale", format!("`{other}`: expected \"auto\", \"prior\", \"jacobian\" or \"none\""))),
     };
     let frames: Result<PathBuf, Vec<Vec<DVec3>>> = match anim.extract::<PathBuf>() {
         Ok(p) => Ok(p),
@@ -81,7 +97,7 @@ pub fn retarget<'py>(py: Python<'py>, src: &Bound<'py, PyAny>, registered: &Boun
     };
     let done = py.detach(|| -> fr_core::Result<Retargeted> {
         let (src, _) = load_mesh(&src)?;
-        let (fitted, _) = load_mesh(&fitted)?;
+        let (fitted, _) = load_mesh(&fitted_arg)?;
         let (names, fields, animation) = match frames {
             Ok(p) => {
                 let ms = io::read_glb_morph_targets_default(&p)?;
@@ -91,9 +107,16 @@ pub fn retarget<'py>(py: Python<'py>, src: &Bound<'py, PyAny>, registered: &Boun
         };
         let labels: Vec<String> = names.iter().map(|n| format!("anim: {n:?}")).collect();
         animation::check_frames(&fields, &labels, src.positions.len(), "src")?;
-        let params = RetargetParams { scale, ..Default::default() };
+        let source = match (&report_json, &report_path, &fitted_arg) {
+            (Some(t), _, _) => io::ReportSource::Text(t),
+            (None, Some(p), _) => io::ReportSource::Named(p),
+            (None, None, MeshArg::File(p)) => io::ReportSource::Beside(p),
+            _ => io::ReportSource::Nothing,
+        };
+        let scaling = io::retarget_scaling(requested, source, src.positions.len())?;
+        let params = RetargetParams { scale: scaling.mode, prior_pose: scaling.prior_pose, ..Default::default() };
         let (fields, report) = animation::retarget(&src, &fitted, &fields, &params)?;
-        Ok(Retargeted { fitted, names, fields, animation, report })
+        Ok(Retargeted { fitted, names, fields, animation, report, scaling })
     });
     done.map_err(|e| raise(py, &e))
 }

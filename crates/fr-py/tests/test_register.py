@@ -79,6 +79,28 @@ def test_retarget_without_scaling_carries_the_displacements_over(reg):
     np.testing.assert_allclose(again.deltas, d, rtol=0, atol=1e-12)
 
 
+def test_retarget_scales_by_the_registrations_prior_fit_as_the_cli_does(reg, tmp_path):
+    glb = ASSETS / "ict_face" / "ict_face_expressions.glb"
+    out = fr.retarget(SRC, reg, glb)
+    assert out.report["scaling"]["mode"] == "prior" and out.report["scaling"]["requested"] == "auto"
+    pose = reg.report["registration"]["basis_fit"]["target_from_source"]
+    src_deltas = fr.retarget(SRC, fr.Mesh.load(SRC), glb, scale="none").deltas
+    want = pose["scale"] * src_deltas @ np.array(pose["rotation"]).T
+    np.testing.assert_allclose(out.deltas, want, rtol=0, atol=1e-9)
+    # The same from the saved folder, by the CLI and by a path: the report beside the OBJ.
+    reg.save(tmp_path / "reg")
+    run_fr("retarget", "--quiet", "--src", str(SRC), "--registered", str(tmp_path / "reg" / "registered.obj"), "--anim", str(glb), "--out", str(tmp_path / "cli.glb"))
+    cli = json.loads((tmp_path / "cli.report.json").read_text())
+    assert cli["scaling"]["mode"] == "prior"
+    by_path = fr.retarget(SRC, tmp_path / "reg" / "registered.obj", glb)
+    np.testing.assert_allclose(by_path.deltas, out.deltas, rtol=0, atol=1e-12)
+    # Without a report (an array mesh): the Jacobian, and why.
+    arr = fr.retarget(SRC, reg.mesh, glb)
+    assert arr.report["scaling"]["mode"] == "jacobian" and "no registration report" in arr.report["scaling"]["note"]
+    with pytest.raises(fr.BadInputError, match="prior"):
+        fr.retarget(SRC, reg.mesh, glb, scale="prior")
+
+
 TRI = np.array([[0, 1, 2]], dtype=np.int64)
 V3 = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
 

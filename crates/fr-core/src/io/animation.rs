@@ -206,3 +206,125 @@ pub fn read_texture_png(texture: Option<&TextureRef>, limits: &Limits) -> Result
         Some(TextureRef::Embedded { bytes, .. }) => Ok(bytes.starts_with(MAGIC).then(|| bytes.clone())),
     }
 }
+
+/// The prior fit's similarity (source → target) of a `fr register` report (`report.json`:
+/// `registration.basis_fit.target_from_source`), for retargeting with
+/// [`crate::animation::ScaleMode::Prior`]. `Ok(None)`: the report is a registration's but it ran
+/// no prior fit (`--no-prior`, `--mode seed`). The report's `registration.source_vertices` must be
+/// `source_vertices`: a report of another source's registration is an error.
+pub fn read_prior_pose(path: impl AsRef<Path>, source_vertices: usize) -> Result<Option<crate::rigid::Similarity>> {
+    let path = path.as_ref();
+    prior_pose(&super::read_json_value(path)?, source_vertices, path)
+}
+
+/// [`read_prior_pose`] of a report already parsed; `origin` names it in errors.
+fn prior_pose(v: &Value, source_vertices: usize, origin: &Path) -> Result<Option<crate::rigid::Similarity>> {
+    let at = |what: &str, msg: String| Error::parse(origin, Some(what.to_string()), msg);
+    let reg = v.get("registration").ok_or_else(|| at("registration", "no `registration` section: not a `fr register` report".into()))?;
+    let n = reg.get("source_vertices").and_then(Value::as_u64).ok_or_else(|| at("registration.source_vertices", "missing or not a count".into()))?;
+    if n != source_vertices as u64 {
+        return Err(at("registration.source_vertices", format!("the report is of a source with {n} vertices, this source has {source_vertices}")));
+    }
+    let fit = match reg.get("basis_fit") {
+        None | Some(Value::Null) => return Ok(None),
+        Some(f) => f,
+    };
+    let t = fit.get("target_from_source").ok_or_else(|| at("registration.basis_fit", "no `target_from_source`".into()))?;
+    let scale =
+        t.get("scale").and_then(Value::as_f64).ok_or_else(|| at("registration.basis_fit.target_from_source.scale", "missing or not a number".into()))?;
+    let rows: [[f64; 3]; 3] =
+        t.get("rotation").cloned().ok_or_else(|| at("registration.basis_fit.target_from_source.rotation", "missing".into())).and_then(|r| {
+            serde_json::from_value(r).map_err(|e| at("registration.basis_fit.target_from_source.rotation", format!("expected a 3×3 array of rows: {e}")))
+        })?;
+    let translation: [f64; 3] = t.get("translation").cloned().and_then(|x| serde_json::from_value(x).ok()).unwrap_or([0.0; 3]);
+    // Row-major rows → glam's columns.
+    let rotation = glam::DMat3::from_cols(
+        DVec3::new(rows[0][0], rows[1][0], rows[2][0]),
+        DVec3::new(rows[0][1], rows[1][1], rows[2][1]),
+        DVec3::new(rows[0][2], rows[1][2], rows[2][2]),
+    );
+    Ok(Some(crate::rigid::Similarity { rotation, translation: DVec3::from_array(translation), scale }))
+}
+
+/// Where retargeting finds the registration's report ([`retarget_scaling`]).
+#[derive(Debug, Clone, Copy)]
+pub enum ReportSource<'a> {
+    /// A file the user named: it must be usable.
+    Named(&'a Path),
+    /// `report.json` beside this registered mesh, when there is one: used when usable.
+    Beside(&'a Path),
+    /// A report in memory (e.g. a Python `Registration`'s): it must be usable.
+    Text(&'a str),
+    /// None (e.g. a registered mesh given as an array).
+    Nothing,
+}
+
+/// How a retargeting run maps displacements, once `auto` is resolved ([`retarget_scaling`]).
+#[derive(Debug, Clone, Serialize)]
+pub struct RetargetScaling {
+    /// The mode used.
+    pub mode: crate::animation::ScaleMode,
+    /// What was asked for: "none", "jacobian", "prior" or "auto".
+    pub requested: &'static str,
+    /// The registration report the prior fit was read from, if any ("(in memory)" for a report
+    /// given as text).
+    pub registration_report: Option<String>,
+    /// Why `auto` did not use the prior fit (`None` when it did, or when a mode was named).
+    pub note: Option<String>,
+    /// The prior fit's similarity, for [`crate::animation::ScaleMode::Prior`].
+    #[serde(skip)]
+    pub prior_pose: Option<crate::rigid::Similarity>,
+}
+
+/// Resolves the displacement mapping of retargeting: `requested` is a mode, or `None` for
+/// `auto` — the prior fit's similarity when the registration's report has one, the Jacobian
+/// otherwise (the note says why). A named or in-memory report, and the report of a requested
+/// `Prior`, must be readable and hold a prior fit: anything else is an error naming the file.
+pub fn retarget_scaling(requested: Option<crate::animation::ScaleMode>, report: ReportSource, source_vertices: usize) -> Result<RetargetScaling> {
+    use crate::animation::ScaleMode;
+    let plain =
+        |mode, requested, note: Option<&str>| RetargetScaling { mode, requested, registration_report: None, note: note.map(str::to_string), prior_pose: None };
+    let requested_name = match requested {
+        Some(ScaleMode::None) => "none",
+        Some(ScaleMode::Jacobian) => "jacobian",
+        Some(ScaleMode::Prior) => "prior",
+        None => "auto",
+    };
+    if let Some(m @ (ScaleMode::None | ScaleMode::Jacobian)) = requested {
+        return Ok(plain(m, requested_name, None));
+    }
+    let memory = Path::new("(the registration's report, in memory)");
+    let (label, pose, must) = match report {
+        ReportSource::Named(p) => (p.display().to_string(), read_prior_pose(p, source_vertices), true),
+        ReportSource::Text(t) => {
+            let v = serde_json::from_str::<Value>(t).map_err(|e| super::json_error(memory, &e));
+            (memory.display().to_string(), v.and_then(|v| prior_pose(&v, source_vertices, memory)), true)
+        }
+        ReportSource::Beside(mesh) => match mesh.parent().map(|d| d.join("report.json")).filter(|p| p.is_file()) {
+            Some(p) => (p.display().to_string(), read_prior_pose(&p, source_vertices), requested.is_some()),
+            None if requested.is_some() => {
+                return Err(Error::input(
+                    mesh.display().to_string(),
+                    "the prior scaling needs the registration's report: there is no report.json beside it (name one with --registration)",
+                ));
+            }
+            None => return Ok(plain(ScaleMode::Jacobian, requested_name, Some("no registration report beside the registered mesh"))),
+        },
+        ReportSource::Nothing if requested.is_some() => {
+            return Err(Error::input("retarget", "the prior scaling needs the registration's report, and none was given"));
+        }
+        ReportSource::Nothing => return Ok(plain(ScaleMode::Jacobian, requested_name, Some("no registration report was given"))),
+    };
+    let with_label = |s: RetargetScaling| RetargetScaling { registration_report: Some(label.clone()), ..s };
+    match pose {
+        Ok(Some(pose)) => Ok(with_label(RetargetScaling { prior_pose: Some(pose), ..plain(ScaleMode::Prior, requested_name, None) })),
+        Ok(None) if requested.is_some() => {
+            Err(Error::input(label.clone(), "the registration ran no prior fit (--no-prior or --mode seed): use the jacobian scaling"))
+        }
+        Ok(None) => Ok(with_label(plain(ScaleMode::Jacobian, requested_name, Some("the registration ran no prior fit")))),
+        Err(e) if !must => {
+            Ok(with_label(plain(ScaleMode::Jacobian, requested_name, Some(&format!("the report beside the registered mesh was not used: {e}")))))
+        }
+        Err(e) => Err(e),
+    }
+}

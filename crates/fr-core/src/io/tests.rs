@@ -871,3 +871,59 @@ fn quality_attributes_follow_the_seam_split_vertices_and_bad_ones_are_refused() 
     assert!(err_text(write_glb(&bad, &m, &GlbOptions { quality: Some(nan), ..Default::default() })).contains("not finite"));
     assert!(!bad.exists());
 }
+
+#[test]
+fn retarget_scaling_reads_the_prior_fit_beside_the_registered_mesh_or_says_why_not() {
+    use crate::animation::ScaleMode;
+    let d = tmp_dir("retarget_scaling");
+    let mesh = d.join("registered.obj");
+    std::fs::write(&mesh, "v 0 0 0\n").unwrap();
+    let report = |n: usize, fit: &str| format!(r#"{{"tool": "fr", "registration": {{"source_vertices": {n}, "basis_fit": {fit}}}}}"#);
+    let fit = r#"{"target_from_source": {"scale": 2.5, "rotation": [[0, -1, 0], [1, 0, 0], [0, 0, 1]], "translation": [1, 2, 3]}}"#;
+
+    // No report beside it: auto falls back to the Jacobian and says why; `prior` is an error.
+    let s = retarget_scaling(None, ReportSource::Beside(&mesh), 4).unwrap();
+    assert_eq!((s.mode, s.requested), (ScaleMode::Jacobian, "auto"));
+    assert!(s.note.unwrap().contains("no registration report"));
+    let e = retarget_scaling(Some(ScaleMode::Prior), ReportSource::Beside(&mesh), 4).unwrap_err().to_string();
+    assert!(e.contains("registered.obj") && e.contains("report.json"), "{e}");
+
+    // A registration's report with a prior fit: auto uses it; rows are read row-major.
+    std::fs::write(d.join("report.json"), report(4, fit)).unwrap();
+    let s = retarget_scaling(None, ReportSource::Beside(&mesh), 4).unwrap();
+    assert_eq!(s.mode, ScaleMode::Prior);
+    let pose = s.prior_pose.unwrap();
+    assert_eq!(pose.scale, 2.5);
+    assert!((pose.rotation * DVec3::X).distance(DVec3::Y) < 1e-12, "{:?}", pose.rotation);
+    assert!(s.registration_report.unwrap().ends_with("report.json"));
+    // A named mode is used as named.
+    assert_eq!(retarget_scaling(Some(ScaleMode::Jacobian), ReportSource::Beside(&mesh), 4).unwrap().mode, ScaleMode::Jacobian);
+
+    // Another source's report: auto falls back (the note names the file and the counts); named, an error.
+    let s = retarget_scaling(None, ReportSource::Beside(&mesh), 5).unwrap();
+    assert_eq!(s.mode, ScaleMode::Jacobian);
+    assert!(s.note.unwrap().contains("4 vertices"));
+    let e = retarget_scaling(None, ReportSource::Named(&d.join("report.json")), 5).unwrap_err().to_string();
+    assert!(e.contains("report.json") && e.contains("5"), "{e}");
+
+    // A registration without a prior fit; a report that is not a registration's; malformed JSON.
+    std::fs::write(d.join("report.json"), report(4, "null")).unwrap();
+    let s = retarget_scaling(None, ReportSource::Beside(&mesh), 4).unwrap();
+    assert_eq!(s.mode, ScaleMode::Jacobian);
+    assert!(s.note.unwrap().contains("no prior fit"));
+    assert!(retarget_scaling(Some(ScaleMode::Prior), ReportSource::Beside(&mesh), 4).unwrap_err().to_string().contains("no prior fit"));
+    for (bad, says) in [
+        (r#"{"tool": "fr"}"#, "registration"),
+        ("{not json", "line 1"),
+        (&report(4, r#"{"target_from_source": {"scale": 1, "rotation": [1, 2]}}"#), "rotation"),
+    ] {
+        std::fs::write(d.join("bad.json"), bad).unwrap();
+        let e = retarget_scaling(None, ReportSource::Named(&d.join("bad.json")), 4).unwrap_err().to_string();
+        assert!(e.contains("bad.json") && e.contains(says), "{e}");
+    }
+    // In memory (a Python Registration's report).
+    let s = retarget_scaling(None, ReportSource::Text(&report(4, fit)), 4).unwrap();
+    assert_eq!(s.mode, ScaleMode::Prior);
+    assert!(retarget_scaling(None, ReportSource::Text("{"), 4).is_err());
+    assert_eq!(retarget_scaling(None, ReportSource::Nothing, 4).unwrap().mode, ScaleMode::Jacobian);
+}

@@ -252,18 +252,32 @@ class Retargeted:
         self._native.save(os.fspath(path))
 
 
-def retarget(src: MeshLike, registered: Union[MeshLike, Registration], anim: Union[PathLike, np.ndarray], *, scale: str = "jacobian") -> Retargeted:
+def retarget(
+    src: MeshLike,
+    registered: Union[MeshLike, Registration],
+    anim: Union[PathLike, np.ndarray],
+    *,
+    scale: str = "auto",
+    registration_report: Optional[PathLike] = None,
+) -> Retargeted:
     """Replays the source's animation on the registered model (``fr retarget``).
 
     Args:
         src: the source (rest) mesh the animation is defined on.
         registered: the fitted model (a :class:`Registration`, an :class:`Mesh` or a file).
         anim: a GLB with morph targets on the source's vertices, or float64 displacements (T, N, 3).
-        scale: ``"jacobian"`` (displacements mapped by the registration's Jacobian) or ``"none"``.
+        scale: ``"auto"`` (``"prior"`` when the registration's report has a prior fit, else
+            ``"jacobian"``), ``"prior"`` (displacements mapped by the rotation and scale of the
+            registration's prior fit), ``"jacobian"`` (by the registration's Jacobian) or ``"none"``.
+        registration_report: ``fr register``'s report.json, for the prior fit; default: the
+            :class:`Registration`'s own report, or report.json beside a registered file.
     """
+    report_json = None
     if isinstance(registered, Registration):
+        report_json = registered._native.report_json
         registered = registered.mesh
-    return Retargeted(_fr.retarget(_path_or(src), _path_or(registered), _path_or(anim), scale))
+    report_path = os.fspath(registration_report) if registration_report is not None else None
+    return Retargeted(_fr.retarget(_path_or(src), _path_or(registered), _path_or(anim), scale, report_json if report_path is None else None, report_path))
 
 
 class Expressions:
