@@ -97,6 +97,10 @@ fn writes_every_output_and_leaves_out_the_scan_of_another_person() {
     assert_eq!(r["prior_source"]["used"], "builtin", "{}", r["prior_source"]);
     assert_eq!(r["prior"], r["prior_source"]["builtin"]["prior"]);
     assert_eq!(r["prior_modes"], 53);
+    // Carried onto the fitted neutral by the neutral's prior-fit similarity (not its Jacobian).
+    let pose = &r["neutral_registration"]["registration"]["basis_fit"]["target_from_source"];
+    assert_eq!(r["prior_transfer"]["scale"], "prior", "{}", r["prior_transfer"]);
+    assert_eq!(r["prior_transfer"]["jacobian_scale_mean"], pose["scale"]);
     assert_eq!(r["prior_source"]["builtin"]["transfer"]["identity"], true);
     assert!(r["neutral_registration"]["registration"]["surface_error"]["median"].is_number());
     // The neutral is fitted with the built-in prior's identity modes only (a neutral has no

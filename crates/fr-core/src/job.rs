@@ -346,6 +346,12 @@ pub fn run_session(inputs: &SessionInputs, progress: Option<Progress>) -> Result
         scan: inputs.neutral_scan(),
         scan_name: &inputs.neutral_name,
         image: inputs.neutral_image.as_ref(),
+        prior_pose: match (&registration, &inputs.neutral) {
+            (Some(r), _) => r.registration.report.basis_fit.as_ref().map(|b| b.target_from_source),
+            // A reused fit's report that cannot tell (unknown, or of another source): the Jacobian.
+            (None, NeutralInput::Reuse(r)) => crate::io::prior_pose_of_report(&r.report, inputs.source.positions.len()).ok().flatten(),
+            (None, NeutralInput::Register(_)) => None,
+        },
     };
     let tracking = crate::track::track_session(&neutral, inputs.prior.as_ref(), &scans, &inputs.params)?;
     Ok(SessionResult { registration, fitted, neutral_seconds, tracking })

@@ -8,8 +8,11 @@
 //! one before ended, each a Gauss–Newton fit of S and the coefficients of a linear basis of D:
 //!
 //! 1. **prior**: D = Σₖ cₖ Bₖ, the source's own blendshapes carried onto the fitted neutral (what
-//!    faces do; the skin's slide along the surface comes with them). Without a prior this stage
-//!    is the smooth free field of stage 3.
+//!    faces do; the skin's slide along the surface comes with them). They are carried by the
+//!    rotation and scale of the neutral registration's prior fit when it ran one
+//!    ([`SessionNeutral::prior_pose`], [`crate::animation::ScaleMode::Prior`]: an expression
+//!    does not stretch with the face's proportions), else by its Jacobian. Without a prior this
+//!    stage is the smooth free field of stage 3.
 //! 2. **gains**: each blendshape that stage 1 activated is reshaped by a smooth gain field,
 //!    D = Σₖ Σₘ cₖ (1 + gₖₘ) φₖₘ Bₖ with φₖₘ a partition of unity over Mₖ farthest-point centres
 //!    on the mode's own support Ωₖ, Mₖ = min(`gain_centres`, ⌈area(Ωₖ) / h²⌉), h =
@@ -913,6 +916,10 @@ pub struct SessionNeutral<'a> {
     pub scan_name: &'a str,
     /// Its texture image, when it has one.
     pub image: Option<&'a RgbaImage>,
+    /// The neutral registration's prior fit (source → neutral scan), when it ran one: the
+    /// expression prior is carried onto the fitted neutral by its rotation and scale
+    /// ([`crate::animation::ScaleMode::Prior`]), else by the registration's Jacobian.
+    pub prior_pose: Option<crate::rigid::Similarity>,
 }
 
 /// Tracks every scan of a session from the fitted neutral `neutral`, with the expression prior
@@ -930,7 +937,11 @@ pub fn track_session(neutral: &SessionNeutral, prior: Option<&ShapeBasis>, scans
     let features = neutral_image.and_then(|image| neutral_features(fitted, &face, &neutral_scan, image, params));
     let (carried, prior_transfer) = match prior {
         Some(b) => {
-            let (deltas, rep) = retarget(source, fitted, &b.deltas, &RetargetParams::default())?;
+            let carry = match neutral.prior_pose {
+                Some(pose) => RetargetParams { scale: crate::animation::ScaleMode::Prior, prior_pose: Some(pose), ..Default::default() },
+                None => RetargetParams::default(),
+            };
+            let (deltas, rep) = retarget(source, fitted, &b.deltas, &carry)?;
             (Some(ShapeBasis { names: b.names.clone(), deltas }), Some(rep))
         }
         None => (None, None),

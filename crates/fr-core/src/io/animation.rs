@@ -208,7 +208,8 @@ pub fn read_texture_png(texture: Option<&TextureRef>, limits: &Limits) -> Result
 }
 
 /// The prior fit's similarity (source → target) of a `fr register` report (`report.json`:
-/// `registration.basis_fit.target_from_source`), for retargeting with
+/// `registration.basis_fit.target_from_source`; of an `fr expressions` report, its
+/// `neutral_registration`'s), for retargeting with
 /// [`crate::animation::ScaleMode::Prior`]. `Ok(None)`: the report is a registration's but it ran
 /// no prior fit (`--no-prior`, `--mode seed`). The report's `registration.source_vertices` must be
 /// `source_vertices`: a report of another source's registration is an error.
@@ -217,8 +218,15 @@ pub fn read_prior_pose(path: impl AsRef<Path>, source_vertices: usize) -> Result
     prior_pose(&super::read_json_value(path)?, source_vertices, path)
 }
 
+/// [`read_prior_pose`] of a report already parsed (e.g. a reused registration's).
+pub fn prior_pose_of_report(v: &Value, source_vertices: usize) -> Result<Option<crate::rigid::Similarity>> {
+    prior_pose(v, source_vertices, Path::new("(the registration's report)"))
+}
+
 /// [`read_prior_pose`] of a report already parsed; `origin` names it in errors.
 fn prior_pose(v: &Value, source_vertices: usize, origin: &Path) -> Result<Option<crate::rigid::Similarity>> {
+    // An `fr expressions` report holds its neutral's registration report.
+    let v = v.get("neutral_registration").filter(|r| r.is_object()).unwrap_or(v);
     let at = |what: &str, msg: String| Error::parse(origin, Some(what.to_string()), msg);
     let reg = v.get("registration").ok_or_else(|| at("registration", "no `registration` section: not a `fr register` report".into()))?;
     let n = reg.get("source_vertices").and_then(Value::as_u64).ok_or_else(|| at("registration.source_vertices", "missing or not a count".into()))?;
