@@ -984,6 +984,44 @@ pub fn deformation_jacobians(src: &[DVec3], fitted: &[DVec3], params: &RetargetP
     Ok((tps.jacobians(src), res, idx.len()))
 }
 
+/// The prior fit's similarity (source → target) in a parsed `fr register` report
+/// (`registration.basis_fit.target_from_source`; in an `fr expressions` report, its
+/// `neutral_registration`'s), for [`ScaleMode::Prior`]. `Ok(None)`: a registration's report
+/// without a prior fit (`--no-prior`, `--mode seed`). Its `registration.source_vertices` must be
+/// `source_vertices`. `origin` names the report in errors ([`crate::io::read_prior_pose`] reads
+/// the file).
+pub fn prior_pose_of_report(v: &serde_json::Value, source_vertices: usize, origin: &std::path::Path) -> Result<Option<crate::rigid::Similarity>> {
+    use serde_json::Value;
+    // An `fr expressions` report holds its neutral's registration report.
+    let v = v.get("neutral_registration").filter(|r| r.is_object()).unwrap_or(v);
+    let at = |what: &str, msg: String| Error::parse(origin, Some(what.to_string()), msg);
+    let reg = v.get("registration").ok_or_else(|| at("registration", "no `registration` section: not a `fr register` report".into()))?;
+    let n = reg.get("source_vertices").and_then(Value::as_u64).ok_or_else(|| at("registration.source_vertices", "missing or not a count".into()))?;
+    if n != source_vertices as u64 {
+        return Err(at("registration.source_vertices", format!("the report is of a source with {n} vertices, this source has {source_vertices}")));
+    }
+    let fit = match reg.get("basis_fit") {
+        None | Some(Value::Null) => return Ok(None),
+        Some(f) => f,
+    };
+    let t = fit.get("target_from_source").ok_or_else(|| at("registration.basis_fit", "no `target_from_source`".into()))?;
+    let field = "registration.basis_fit.target_from_source";
+    let scale = t.get("scale").and_then(Value::as_f64).ok_or_else(|| at(&format!("{field}.scale"), "missing or not a number".into()))?;
+    let rows: [[f64; 3]; 3] = t
+        .get("rotation")
+        .cloned()
+        .ok_or_else(|| at(&format!("{field}.rotation"), "missing".into()))
+        .and_then(|r| serde_json::from_value(r).map_err(|e| at(&format!("{field}.rotation"), format!("expected a 3×3 array of rows: {e}"))))?;
+    let translation: [f64; 3] = t.get("translation").cloned().and_then(|x| serde_json::from_value(x).ok()).unwrap_or([0.0; 3]);
+    // Row-major rows → glam's columns.
+    let rotation = DMat3::from_cols(
+        DVec3::new(rows[0][0], rows[1][0], rows[2][0]),
+        DVec3::new(rows[0][1], rows[1][1], rows[2][1]),
+        DVec3::new(rows[0][2], rows[1][2], rows[2][2]),
+    );
+    Ok(Some(crate::rigid::Similarity { rotation, translation: DVec3::from_array(translation), scale }))
+}
+
 /// A prior fit's similarity as retargeting uses it: a proper rotation and a finite positive scale.
 fn check_pose(pose: &crate::rigid::Similarity) -> Result<()> {
     let r = pose.rotation;

@@ -349,7 +349,11 @@ pub fn run_session(inputs: &SessionInputs, progress: Option<Progress>) -> Result
         prior_pose: match (&registration, &inputs.neutral) {
             (Some(r), _) => r.registration.report.basis_fit.as_ref().map(|b| b.target_from_source),
             // A reused fit's report that cannot tell (unknown, or of another source): the Jacobian.
-            (None, NeutralInput::Reuse(r)) => crate::io::prior_pose_of_report(&r.report, inputs.source.positions.len()).ok().flatten(),
+            (None, NeutralInput::Reuse(r)) => {
+                crate::animation::prior_pose_of_report(&r.report, inputs.source.positions.len(), std::path::Path::new("the reused registration's report"))
+                    .ok()
+                    .flatten()
+            }
             (None, NeutralInput::Register(_)) => None,
         },
     };

@@ -215,43 +215,7 @@ pub fn read_texture_png(texture: Option<&TextureRef>, limits: &Limits) -> Result
 /// `source_vertices`: a report of another source's registration is an error.
 pub fn read_prior_pose(path: impl AsRef<Path>, source_vertices: usize) -> Result<Option<crate::rigid::Similarity>> {
     let path = path.as_ref();
-    prior_pose(&super::read_json_value(path)?, source_vertices, path)
-}
-
-/// [`read_prior_pose`] of a report already parsed (e.g. a reused registration's).
-pub fn prior_pose_of_report(v: &Value, source_vertices: usize) -> Result<Option<crate::rigid::Similarity>> {
-    prior_pose(v, source_vertices, Path::new("(the registration's report)"))
-}
-
-/// [`read_prior_pose`] of a report already parsed; `origin` names it in errors.
-fn prior_pose(v: &Value, source_vertices: usize, origin: &Path) -> Result<Option<crate::rigid::Similarity>> {
-    // An `fr expressions` report holds its neutral's registration report.
-    let v = v.get("neutral_registration").filter(|r| r.is_object()).unwrap_or(v);
-    let at = |what: &str, msg: String| Error::parse(origin, Some(what.to_string()), msg);
-    let reg = v.get("registration").ok_or_else(|| at("registration", "no `registration` section: not a `fr register` report".into()))?;
-    let n = reg.get("source_vertices").and_then(Value::as_u64).ok_or_else(|| at("registration.source_vertices", "missing or not a count".into()))?;
-    if n != source_vertices as u64 {
-        return Err(at("registration.source_vertices", format!("the report is of a source with {n} vertices, this source has {source_vertices}")));
-    }
-    let fit = match reg.get("basis_fit") {
-        None | Some(Value::Null) => return Ok(None),
-        Some(f) => f,
-    };
-    let t = fit.get("target_from_source").ok_or_else(|| at("registration.basis_fit", "no `target_from_source`".into()))?;
-    let scale =
-        t.get("scale").and_then(Value::as_f64).ok_or_else(|| at("registration.basis_fit.target_from_source.scale", "missing or not a number".into()))?;
-    let rows: [[f64; 3]; 3] =
-        t.get("rotation").cloned().ok_or_else(|| at("registration.basis_fit.target_from_source.rotation", "missing".into())).and_then(|r| {
-            serde_json::from_value(r).map_err(|e| at("registration.basis_fit.target_from_source.rotation", format!("expected a 3×3 array of rows: {e}")))
-        })?;
-    let translation: [f64; 3] = t.get("translation").cloned().and_then(|x| serde_json::from_value(x).ok()).unwrap_or([0.0; 3]);
-    // Row-major rows → glam's columns.
-    let rotation = glam::DMat3::from_cols(
-        DVec3::new(rows[0][0], rows[1][0], rows[2][0]),
-        DVec3::new(rows[0][1], rows[1][1], rows[2][1]),
-        DVec3::new(rows[0][2], rows[1][2], rows[2][2]),
-    );
-    Ok(Some(crate::rigid::Similarity { rotation, translation: DVec3::from_array(translation), scale }))
+    crate::animation::prior_pose_of_report(&super::read_json_value(path)?, source_vertices, path)
 }
 
 /// Where retargeting finds the registration's report ([`retarget_scaling`]).
@@ -306,7 +270,7 @@ pub fn retarget_scaling(requested: Option<crate::animation::ScaleMode>, report: 
         ReportSource::Named(p) => (p.display().to_string(), read_prior_pose(p, source_vertices), true),
         ReportSource::Text(t) => {
             let v = serde_json::from_str::<Value>(t).map_err(|e| super::json_error(memory, &e));
-            (memory.display().to_string(), v.and_then(|v| prior_pose(&v, source_vertices, memory)), true)
+            (memory.display().to_string(), v.and_then(|v| crate::animation::prior_pose_of_report(&v, source_vertices, memory)), true)
         }
         ReportSource::Beside(mesh) => match mesh.parent().map(|d| d.join("report.json")).filter(|p| p.is_file()) {
             Some(p) => (p.display().to_string(), read_prior_pose(&p, source_vertices), requested.is_some()),
