@@ -1013,12 +1013,8 @@ pub fn prior_pose_of_report(v: &serde_json::Value, source_vertices: usize, origi
         .ok_or_else(|| at(&format!("{field}.rotation"), "missing".into()))
         .and_then(|r| serde_json::from_value(r).map_err(|e| at(&format!("{field}.rotation"), format!("expected a 3×3 array of rows: {e}"))))?;
     let translation: [f64; 3] = t.get("translation").cloned().and_then(|x| serde_json::from_value(x).ok()).unwrap_or([0.0; 3]);
-    // Row-major rows → glam's columns.
-    let rotation = DMat3::from_cols(
-        DVec3::new(rows[0][0], rows[1][0], rows[2][0]),
-        DVec3::new(rows[0][1], rows[1][1], rows[2][1]),
-        DVec3::new(rows[0][2], rows[1][2], rows[2][2]),
-    );
+    // Rows as columns, transposed: the row-major matrix `Similarity`'s serializer writes.
+    let rotation = DMat3::from_cols_array_2d(&rows).transpose();
     Ok(Some(crate::rigid::Similarity { rotation, translation: DVec3::from_array(translation), scale }))
 }
 

@@ -272,7 +272,7 @@ pub fn retarget_scaling(requested: Option<crate::animation::ScaleMode>, report: 
             let v = serde_json::from_str::<Value>(t).map_err(|e| super::json_error(memory, &e));
             (memory.display().to_string(), v.and_then(|v| crate::animation::prior_pose_of_report(&v, source_vertices, memory)), true)
         }
-        ReportSource::Beside(mesh) => match mesh.parent().map(|d| d.join("report.json")).filter(|p| p.is_file()) {
+        ReportSource::Beside(mesh) => match mesh.parent().map(|d| d.join(super::output::REPORT)).filter(|p| p.is_file()) {
             Some(p) => (p.display().to_string(), read_prior_pose(&p, source_vertices), requested.is_some()),
             None if requested.is_some() => {
                 return Err(Error::input(
