@@ -449,6 +449,9 @@ pub fn retarget(args: &RetargetArgs, started: Instant) -> Result<()> {
     let rp = report_path(&args.out);
     let mut inputs = vec![args.src.as_path(), args.registered.as_path(), args.anim.as_path()];
     inputs.extend(args.registration.as_deref());
+    // Without --registration the report beside FITTED is read (auto and prior): an input too.
+    let beside = if args.registration.is_none() && matches!(args.scale, ScaleArg::Auto | ScaleArg::Prior) { io::report_beside(&args.registered) } else { None };
+    inputs.extend(beside.as_deref());
     check_outputs(&[&args.out, &rp], &inputs)?;
     let t_read = Instant::now();
     let limits = io::Limits::default();

@@ -169,6 +169,13 @@ fn retarget_scales_by_the_prior_fit_of_the_registrations_report() {
             assert!(x.distance(want) <= 1e-5 * (1.0 + want.length()), "{x} vs {want}"); // f32 in the GLB
         }
     }
+    // The report beside FITTED is an input: an output named over it is refused, and it is kept.
+    let kept = std::fs::read(reg.join("report.json")).unwrap();
+    let o = fr(&["retarget", "--src", s(&src), "--registered", s(&fitted), "--anim", s(&glb), "--out", s(&reg.join("report.json"))]);
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("would overwrite the input") && err.contains("report.json"), "{err}");
+    assert_eq!(std::fs::read(reg.join("report.json")).unwrap(), kept, "the registration's report was changed");
     // A report of another source, named: refused, naming it; nothing written.
     let other = d.join("other_report.json");
     std::fs::write(&other, report(12)).unwrap();

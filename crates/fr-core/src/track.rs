@@ -159,6 +159,11 @@ pub struct TrackParams {
     /// Stage 2 reshapes the prior modes whose displacement (mean over the vertices) is at least
     /// this fraction of the largest mode's. Default 0.05.
     pub active_fraction: f64,
+    /// Stage 2 reshapes only the modes whose largest displacement on the face (at their stage-1
+    /// weight) is at least this many times stage 1's correspondence RMSE: a mode that moves the
+    /// face by less than the scan's noise is not seen, and its gain fields, scaled to what it
+    /// moves, would fit the noise. Default 5.
+    pub min_active_displacement: f64,
     /// At most this many modes are reshaped (the strongest). Default 6.
     pub max_active_modes: usize,
     /// Centres of the free smooth residual of stage 3 (3 modes each); 0 turns it off. Without a
@@ -191,6 +196,7 @@ impl Default for TrackParams {
             gain_centres: 10,
             gain_spacing: 0.07,
             active_fraction: 0.05,
+            min_active_displacement: 5.0,
             max_active_modes: 6,
             residual_centres: 0,
             texture_radius: 0.03,
@@ -239,9 +245,10 @@ impl TrackParams {
         if !(0.0..=1.0).contains(&self.active_fraction) || !(0.0..=1.0).contains(&self.min_fitted_fraction) || !(0.0..=1.0).contains(&self.texture_rarity) {
             return bad("active_fraction, min_fitted_fraction and texture_rarity must be in [0, 1]".into());
         }
-        let positive = [self.surface_gate, self.max_median_error, self.texture_radius, self.texture_tolerance, self.gain_spacing].iter().all(|&x| x > 0.0);
+        let positive = [self.surface_gate, self.max_median_error, self.texture_radius, self.texture_tolerance, self.gain_spacing].iter().all(|&x| x > 0.0)
+            && self.min_active_displacement >= 0.0;
         if !positive {
-            return bad("surface_gate, max_median_error, texture_radius, texture_tolerance and gain_spacing must be > 0".into());
+            return bad("surface_gate, max_median_error, texture_radius, texture_tolerance and gain_spacing must be > 0, min_active_displacement ≥ 0".into());
         }
         if self.gain_centres > 200 || self.residual_centres > 200 || self.max_active_modes > 64 {
             return bad("gain_centres and residual_centres must be ≤ 200, max_active_modes ≤ 64".into());
@@ -629,17 +636,19 @@ pub fn track(source: &TrackSource, scan: &SurfaceTarget, texture: Option<&Textur
     let mut rest = source.neutral.positions.clone();
     let mut s = Similarity::IDENTITY;
     let mut active_modes = Vec::new();
-    let mut stage = |name, rest: &[DVec3], basis: &ShapeBasis, s: &mut Similarity, p: &StageParams| -> Result<Vec<f64>> {
+    // Each stage's coefficients and its correspondence RMSE at the end.
+    let mut stage = |name, rest: &[DVec3], basis: &ShapeBasis, s: &mut Similarity, p: &StageParams| -> Result<(Vec<f64>, f64)> {
         let pairing = if p.inner_borders { scan } else { &outer_scan };
         let fit = fit_stage(name, source.neutral, rest, basis, *s, pairing, texture, p, params)?;
         *s = fit.scan_from_neutral;
+        let rmse = fit.report.rmse_abs[1];
         stages.push(fit.report);
-        Ok(fit.coefficients)
+        Ok((fit.coefficients, rmse))
     };
     match source.prior {
         Some(prior) => {
-            let c = stage("prior", &rest, prior, &mut s, &params.prior)?;
-            let active = active(prior, &c, params);
+            let (c, rmse) = stage("prior", &rest, prior, &mut s, &params.prior)?;
+            let active = active(prior, &c, source.face, rmse, params);
             active_modes = active.iter().map(|&k| ModeWeight { name: prior.names[k].clone(), weight: c[k] }).collect();
             if params.gain_centres > 0 && !active.is_empty() {
                 // The active modes at their weights are the rest of the gain fit (the weak modes
@@ -648,7 +657,7 @@ pub fn track(source: &TrackSource, scan: &SurfaceTarget, texture: Option<&Textur
                 active.iter().for_each(|&k| kept[k] = c[k]);
                 rest = prior.apply(&rest, &kept);
                 let gains = gain_basis(source.face, &source.neutral.triangles, prior, &c, &active, &rest, params);
-                let g = stage("gains", &rest, &gains, &mut s, &params.local)?;
+                let (g, _) = stage("gains", &rest, &gains, &mut s, &params.local)?;
                 rest = gains.apply(&rest, &g);
             } else {
                 rest = prior.apply(&rest, &c);
@@ -656,13 +665,13 @@ pub fn track(source: &TrackSource, scan: &SurfaceTarget, texture: Option<&Textur
         }
         None => {
             let basis = residual_basis(&rest, source.face, params.residual_centres.max(24));
-            let c = stage("residual", &rest, &basis, &mut s, &params.prior)?;
+            let (c, _) = stage("residual", &rest, &basis, &mut s, &params.prior)?;
             rest = basis.apply(&rest, &c);
         }
     }
     if source.prior.is_some() && params.residual_centres > 0 {
         let basis = residual_basis(&rest, source.face, params.residual_centres);
-        let c = stage("residual", &rest, &basis, &mut s, &params.local)?;
+        let (c, _) = stage("residual", &rest, &basis, &mut s, &params.local)?;
         rest = basis.apply(&rest, &c);
     }
     let displacement: Vec<DVec3> = rest.iter().zip(&source.neutral.positions).map(|(a, b)| *a - *b).collect();
@@ -673,11 +682,16 @@ pub fn track(source: &TrackSource, scan: &SurfaceTarget, texture: Option<&Textur
 }
 
 /// The prior modes that stage 1 activated: mean displacement ≥ `active_fraction` of the strongest
-/// mode's (and > 0), at most `max_active_modes`, strongest first (ties by index).
-fn active(prior: &ShapeBasis, c: &[f64], params: &TrackParams) -> Vec<usize> {
+/// mode's (and > 0), largest displacement on the face (`face`) ≥ `min_active_displacement` times
+/// the stage's correspondence RMSE `rmse_abs`, at most `max_active_modes`, strongest first (ties
+/// by index).
+fn active(prior: &ShapeBasis, c: &[f64], face: &[bool], rmse_abs: f64, params: &TrackParams) -> Vec<usize> {
     let strength: Vec<f64> = prior.deltas.iter().zip(c).map(|(d, &w)| w.abs() * d.iter().map(|v| v.length()).sum::<f64>() / d.len().max(1) as f64).collect();
+    let reach = |k: usize| c[k].abs() * prior.deltas[k].iter().zip(face).filter(|(_, f)| **f).map(|(v, _)| v.length()).fold(0.0, f64::max);
     let top = strength.iter().cloned().fold(0.0, f64::max);
-    let mut idx: Vec<usize> = (0..strength.len()).filter(|&k| strength[k] > 0.0 && strength[k] >= params.active_fraction * top).collect();
+    let mut idx: Vec<usize> = (0..strength.len())
+        .filter(|&k| strength[k] > 0.0 && strength[k] >= params.active_fraction * top && reach(k) >= params.min_active_displacement * rmse_abs)
+        .collect();
     idx.sort_by(|&a, &b| strength[b].total_cmp(&strength[a]).then(a.cmp(&b)));
     idx.truncate(params.max_active_modes);
     idx
@@ -755,7 +769,6 @@ fn residual_basis(positions: &[DVec3], face: &[bool], centres: usize) -> ShapeBa
     out
 }
 
-/// The report of a tracked scan: head motion, surface error, fitted fraction, and whether it is
 /// The report of a tracked scan: head motion, surface error, fitted fraction, and whether it is
 /// accepted.
 #[allow(clippy::too_many_arguments)]
@@ -1134,6 +1147,22 @@ mod tests {
         assert!((1..=3).contains(&small), "{small} gain fields on a small support");
         let fine = TrackParams { gain_spacing: 1e-3, ..Default::default() };
         assert_eq!(fields(&fine, "small"), d.gain_centres, "with a fine spacing the cap decides");
+    }
+
+    #[test]
+    fn a_mode_that_moves_the_face_less_than_the_noise_is_not_reshaped() {
+        // Four vertices, the last off the face. Mode 0 moves vertex 0 by 1 (weight 1: reach 1),
+        // mode 1 vertex 1 by 1 (weight 0.1: reach 0.1), mode 2 only the off-face vertex (reach 0
+        // on the face). Strengths (weight × mean displacement) 0.25, 0.025, 0.125: all ≥ 5 % of the top.
+        let unit = |i: usize| (0..4).map(|v| if v == i { DVec3::X } else { DVec3::ZERO }).collect::<Vec<_>>();
+        let prior = ShapeBasis { names: vec!["a".into(), "b".into(), "c".into()], deltas: vec![unit(0), unit(1), unit(3)] };
+        let (c, face) = ([1.0, 0.1, 0.5], [true, true, true, false]);
+        let with = |gate: f64, rmse: f64| active(&prior, &c, &face, rmse, &TrackParams { min_active_displacement: gate, ..Default::default() });
+        assert_eq!(with(0.0, 0.01), [0, 2, 1], "no gate: the strength rule alone, strongest first");
+        // Gate 5: reach ≥ 5 × RMSE. RMSE 0.01 → 0.05 (mode 1's 0.1 passes); 0.03 → 0.15 (it does not).
+        assert_eq!(with(5.0, 0.01), [0, 1]);
+        assert_eq!(with(5.0, 0.03), [0]);
+        assert_eq!(with(5.0, 0.3), Vec::<usize>::new(), "mode 0's reach 1 < 1.5");
     }
 
     #[test]

@@ -20,6 +20,9 @@ pub struct Retargeted {
     animation: Option<MorphAnimation>,
     report: RetargetReport,
     scaling: io::RetargetScaling,
+    /// The files read (source, registered model, animation, registration report): `save`
+    /// never writes over one.
+    inputs: Vec<PathBuf>,
 }
 
 #[pymethods]
@@ -51,6 +54,9 @@ impl Retargeted {
     /// source's animation, when it had one) as GLB, as `fr retarget --out` does.
     fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
         py.detach(|| -> fr_core::Result<()> {
+            if let Some(i) = self.inputs.iter().find(|i| io::same_file(i, &path)) {
+                return Err(fr_core::Error::input(path.display().to_string(), format!("would overwrite the input {}", i.display())));
+            }
             let texture_png = io::read_texture_png(self.fitted.texture.as_ref(), &io::Limits::default())?;
             let morph_targets = self.names.iter().cloned().zip(self.fields.iter().cloned()).collect();
             let options = GlbOptions { texture_png, morph_targets, animation: self.animation.clone(), name: Some("retargeted".into()), ..Default::default() };
@@ -95,6 +101,9 @@ pub fn retarget<'py>(
             Err(flat.chunks_exact(3 * n.max(1)).map(|f| f.chunks_exact(3).map(|c| DVec3::new(c[0], c[1], c[2])).collect()).collect())
         }
     };
+    let mut inputs: Vec<PathBuf> = [&src, &fitted_arg].into_iter().filter_map(|m| if let MeshArg::File(p) = m { Some(p.clone()) } else { None }).collect();
+    inputs.extend(frames.as_ref().ok().cloned());
+    inputs.extend(report_path.clone());
     let done = py.detach(|| -> fr_core::Result<Retargeted> {
         let (src, _) = load_mesh(&src)?;
         let (fitted, _) = load_mesh(&fitted_arg)?;
@@ -113,10 +122,13 @@ pub fn retarget<'py>(
             (None, None, MeshArg::File(p)) => io::ReportSource::Beside(p),
             _ => io::ReportSource::Nothing,
         };
+        if let io::ReportSource::Beside(p) = source {
+            inputs.extend(io::report_beside(p));
+        }
         let scaling = io::retarget_scaling(requested, source, src.positions.len())?;
         let params = RetargetParams { scale: scaling.mode, prior_pose: scaling.prior_pose, ..Default::default() };
         let (fields, report) = animation::retarget(&src, &fitted, &fields, &params)?;
-        Ok(Retargeted { fitted, names, fields, animation, report, scaling })
+        Ok(Retargeted { fitted, names, fields, animation, report, scaling, inputs })
     });
     done.map_err(|e| raise(py, &e))
 }

@@ -94,6 +94,14 @@ def test_retarget_scales_by_the_registrations_prior_fit_as_the_cli_does(reg, tmp
     assert cli["scaling"]["mode"] == "prior"
     by_path = fr.retarget(SRC, tmp_path / "reg" / "registered.obj", glb)
     np.testing.assert_allclose(by_path.deltas, out.deltas, rtol=0, atol=1e-12)
+    # What it read (the report beside the OBJ among them) is never written over.
+    kept = (tmp_path / "reg" / "report.json").read_bytes()
+    for name in ["report.json", "registered.obj"]:
+        with pytest.raises(fr.BadInputError, match="would overwrite the input"):
+            by_path.save(tmp_path / "reg" / name)
+    assert (tmp_path / "reg" / "report.json").read_bytes() == kept
+    by_path.save(tmp_path / "saved.glb")
+    assert (tmp_path / "saved.glb").stat().st_size > 0
     # Without a report (an array mesh): the Jacobian, and why.
     arr = fr.retarget(SRC, reg.mesh, glb)
     assert arr.report["scaling"]["mode"] == "jacobian" and "no registration report" in arr.report["scaling"]["note"]

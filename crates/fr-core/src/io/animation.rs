@@ -218,6 +218,12 @@ pub fn read_prior_pose(path: impl AsRef<Path>, source_vertices: usize) -> Result
     crate::animation::prior_pose_of_report(&super::read_json_value(path)?, source_vertices, path)
 }
 
+/// The registration's `report.json` beside a registered mesh, when there is one: what
+/// [`ReportSource::Beside`] reads (an input, so no output may be written over it).
+pub fn report_beside(mesh: &Path) -> Option<std::path::PathBuf> {
+    mesh.parent().map(|d| d.join(super::output::REPORT)).filter(|p| p.is_file())
+}
+
 /// Where retargeting finds the registration's report ([`retarget_scaling`]).
 #[derive(Debug, Clone, Copy)]
 pub enum ReportSource<'a> {
@@ -272,7 +278,7 @@ pub fn retarget_scaling(requested: Option<crate::animation::ScaleMode>, report: 
             let v = serde_json::from_str::<Value>(t).map_err(|e| super::json_error(memory, &e));
             (memory.display().to_string(), v.and_then(|v| crate::animation::prior_pose_of_report(&v, source_vertices, memory)), true)
         }
-        ReportSource::Beside(mesh) => match mesh.parent().map(|d| d.join(super::output::REPORT)).filter(|p| p.is_file()) {
+        ReportSource::Beside(mesh) => match report_beside(mesh) {
             Some(p) => (p.display().to_string(), read_prior_pose(&p, source_vertices), requested.is_some()),
             None if requested.is_some() => {
                 return Err(Error::input(
