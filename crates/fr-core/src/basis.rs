@@ -76,6 +76,11 @@ impl ShapeBasis {
     }
 }
 
+/// The coefficient below which the expression sparsity ([`BasisParams::expression_sparsity`])
+/// turns from about λ|c| into a quadratic hold (λ c² / ε): a blendshape weight this small moves a
+/// face by a fraction of a millimetre.
+pub const SPARSITY_EPSILON: f64 = 0.05;
+
 /// Shape-basis fit parameters.
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -102,6 +107,19 @@ pub struct BasisParams {
     pub initial_regularization: f64,
     /// Factor per step. Default 0.7.
     pub regularization_decay: f64,
+    /// Weight λ of a sparsity prior on the expression blendshapes (every mode not named
+    /// `identity_*`, as the built-in prior names its modes): about λ Σⱼ |cⱼ|, relative like
+    /// `regularization` to the mean diagonal of the normal equations, applied by iterative
+    /// reweighting (λ / (|cⱼ| + [`SPARSITY_EPSILON`]) on the diagonal, from the coefficients of
+    /// the step before). A face on a scan shows a few expressions, not all 53 a little; without
+    /// it the blendshapes absorb part of the identity (on the shared cases about half of them
+    /// came out negative even on scans with no expression, the identity coefficients at 0.75–0.90
+    /// of the truth). Default 0.005: the correspondence median fell on all 9 shared cases
+    /// (e.g. ict_scan_cropped 0.320 → 0.284 and 0.382 → 0.288 % D) and the ICT → Lee landmarks
+    /// from 3.55 to 3.21 % IOD; 0.01 and 0.02 gave 2.98 and 3.29 on Lee but cropped/001 0.324
+    /// and 0.305, 0.03 and 0.1 were worse on most cases. 0: off (a `--src-basis` whose identity
+    /// modes are not named `identity_*` may want that).
+    pub expression_sparsity: f64,
     /// Weight of each given landmark match, in samples. Default 2.
     pub landmark_weight: f64,
     /// Weight of a searched landmark relative to a given one, times its search confidence
@@ -133,6 +151,7 @@ impl Default for BasisParams {
             regularization: 1e-3,
             initial_regularization: 1.0,
             regularization_decay: 0.7,
+            expression_sparsity: 0.005,
             landmark_weight: 2.0,
             searched_landmark_weight: 0.0,
             init_from_landmarks: true,
@@ -197,6 +216,7 @@ pub fn fit_basis(
 
     let cen = samples.iter().map(|&v| source.positions[v as usize]).sum::<DVec3>() / n_s.max(1) as f64;
     let mut c = vec![0.0; k];
+    let expression: Vec<bool> = basis.names.iter().map(|n| !n.starts_with(crate::prior::IDENTITY_MODE_PREFIX)).collect();
     let mut s = init;
     let mut rmse = [f64::NAN; 2];
     let mut stop = BasisStop::MaxIterations;
@@ -239,8 +259,10 @@ pub fn fit_basis(
         let (mut n, mut rhs) = normal_equations(basis, &shape, &used, cen);
         let trace_c: f64 = (0..k).map(|j| n[(j, j)]).sum();
         let reg = (params.initial_regularization * params.regularization_decay.powi(it as i32)).max(params.regularization);
-        let mu = reg * trace_c / k.max(1) as f64;
+        let mean_diag = trace_c / k.max(1) as f64;
         for j in 0..k {
+            let sparse = if expression[j] { params.expression_sparsity * mean_diag / (c[j].abs() + SPARSITY_EPSILON) } else { 0.0 };
+            let mu = reg * mean_diag + sparse;
             n[(j, j)] += mu;
             rhs[j] -= mu * c[j];
         }
@@ -404,7 +426,9 @@ mod tests {
             scale: 1.03 * s_true.scale,
             translation: s_true.translation + DVec3::new(0.02, -0.03, 0.01),
         };
-        let params = BasisParams { samples: 600, max_iterations: 200, rmse_epsilon: 1e-6, regularization: 1e-9, ..Default::default() };
+        // No priors: the exact answer is the least-squares one.
+        let params =
+            BasisParams { samples: 600, max_iterations: 200, rmse_epsilon: 1e-6, regularization: 1e-9, expression_sparsity: 0.0, ..Default::default() };
         let fit = fit_basis(&source, &basis, &[], init, &rt, &params).unwrap();
         // The pairs are closest points on the faceted target, so the fit reaches the answer only
         // in the limit; 2e-3 is 1 % of the smallest mode's displacement at coefficient 1.
@@ -415,6 +439,33 @@ mod tests {
         let worst = fitted.iter().zip(&target_mesh.positions).map(|(p, q)| fit.target_from_source.apply(*p).distance(*q)).fold(0.0, f64::max);
         assert!(worst < 2e-3 * target_mesh.bounds().diagonal(), "worst vertex {worst}");
         assert!(fit.rmse_abs[1] < fit.rmse_abs[0]);
+    }
+
+    /// An expression blendshape that moves the face exactly as an identity mode does (the two
+    /// explain the scan equally well): with the plain ridge the two share the weight equally;
+    /// with the sparsity prior on expressions the identity mode takes it and the fit still
+    /// reaches the scan. What the expression keeps is where the ridge's pull on the identity
+    /// mode (1e-3 · a) meets the sparsity's near zero (λ / ε = 0.1 per unit of b): b ≈ 1 % of a,
+    /// so below 2 %.
+    #[test]
+    fn an_expression_that_duplicates_an_identity_mode_takes_none_of_its_weight() {
+        let (source, setup_basis) = setup();
+        let bump = setup_basis.deltas[1].clone();
+        let basis = ShapeBasis { names: vec!["identity_00".into(), "cheekPuff".into()], deltas: vec![bump.clone(), bump] };
+        let target_mesh = source.with_positions(basis.apply(&source.positions, &[0.8, 0.0]));
+        let bvh = Bvh::from_mesh(&target_mesh);
+        let (face_normals, border) = (target_mesh.face_normals(), target_mesh.border_vertices());
+        let rt = SurfaceTarget { mesh: &target_mesh, bvh: &bvh, face_normals: &face_normals, border: &border };
+        let fit = |sparsity: f64| {
+            let params = BasisParams { samples: 600, max_iterations: 200, rmse_epsilon: 1e-7, expression_sparsity: sparsity, ..Default::default() };
+            fit_basis(&source, &basis, &[], Similarity::IDENTITY, &rt, &params).unwrap()
+        };
+        let (ridge, sparse) = (fit(0.0), fit(BasisParams::default().expression_sparsity));
+        let [a, b] = [ridge.coefficients[0], ridge.coefficients[1]];
+        assert!((a - b).abs() < 0.01 * (a + b) && (a + b - 0.8).abs() < 0.02, "ridge: {a}, {b} (equal shares of 0.8 expected)");
+        let [a, b] = [sparse.coefficients[0], sparse.coefficients[1]];
+        assert!(b.abs() < 0.02 * a && (a + b - 0.8).abs() < 0.02, "sparse: identity {a}, expression {b}");
+        assert!(sparse.rmse_abs[1] < 1e-3 * target_mesh.bounds().diagonal(), "{:?}", sparse.rmse_abs);
     }
 
     #[test]
