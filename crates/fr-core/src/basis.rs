@@ -76,6 +76,11 @@ impl ShapeBasis {
     }
 }
 
+/// Names of a prior's identity modes start with this (`identity_00` …, as
+/// `scripts/make_face_prior.py` writes them); every other mode is an expression blendshape
+/// (held sparse by [`BasisParams::expression_sparsity`]).
+pub const IDENTITY_MODE_PREFIX: &str = "identity_";
+
 /// The coefficient below which the expression sparsity ([`BasisParams::expression_sparsity`])
 /// turns from about λ|c| into a quadratic hold (λ c² / ε): a blendshape weight this small moves a
 /// face by a fraction of a millimetre.
@@ -216,7 +221,7 @@ pub fn fit_basis(
 
     let cen = samples.iter().map(|&v| source.positions[v as usize]).sum::<DVec3>() / n_s.max(1) as f64;
     let mut c = vec![0.0; k];
-    let expression: Vec<bool> = basis.names.iter().map(|n| !n.starts_with(crate::prior::IDENTITY_MODE_PREFIX)).collect();
+    let expression: Vec<bool> = basis.names.iter().map(|n| !n.starts_with(IDENTITY_MODE_PREFIX)).collect();
     let mut s = init;
     let mut rmse = [f64::NAN; 2];
     let mut stop = BasisStop::MaxIterations;

@@ -43,9 +43,7 @@ pub struct FacePrior {
     pub basis: ShapeBasis,
 }
 
-/// Names of a prior's identity modes start with this (`identity_00` …, as
-/// `scripts/make_face_prior.py` writes them); every other mode is an expression blendshape.
-pub const IDENTITY_MODE_PREFIX: &str = "identity_";
+pub use crate::basis::IDENTITY_MODE_PREFIX;
 
 /// The expression blendshapes of a prior's basis (or of its transfer onto a source): every mode
 /// but the identity modes, in order.
