@@ -447,11 +447,21 @@ struct RetargetCliReport<'a> {
 pub fn retarget(args: &RetargetArgs, started: Instant) -> Result<()> {
     check_fps(args.fps)?;
     let rp = report_path(&args.out);
+    let requested = match args.scale {
+        ScaleArg::None => Some(ScaleMode::None),
+        ScaleArg::Jacobian => Some(ScaleMode::Jacobian),
+        ScaleArg::Prior => Some(ScaleMode::Prior),
+        ScaleArg::Auto => None,
+    };
+    let report_source = match &args.registration {
+        Some(p) => io::ReportSource::Named(p),
+        None => io::ReportSource::Beside(&args.registered),
+    };
     let mut inputs = vec![args.src.as_path(), args.registered.as_path(), args.anim.as_path()];
     inputs.extend(args.registration.as_deref());
-    // Without --registration the report beside FITTED is read (auto and prior): an input too.
-    let beside = if args.registration.is_none() && matches!(args.scale, ScaleArg::Auto | ScaleArg::Prior) { io::report_beside(&args.registered) } else { None };
-    inputs.extend(beside.as_deref());
+    // The report the scaling reads (the one beside FITTED too) is an input.
+    let report_file = report_source.file(requested);
+    inputs.extend(report_file.as_deref());
     check_outputs(&[&args.out, &rp], &inputs)?;
     let t_read = Instant::now();
     let limits = io::Limits::default();
@@ -478,16 +488,6 @@ pub fn retarget(args: &RetargetArgs, started: Instant) -> Result<()> {
     }
     let texture = if fitted.uv.is_some() { texture_of(&fitted)? } else { None };
     let read_seconds = t_read.elapsed().as_secs_f64();
-    let requested = match args.scale {
-        ScaleArg::None => Some(ScaleMode::None),
-        ScaleArg::Jacobian => Some(ScaleMode::Jacobian),
-        ScaleArg::Prior => Some(ScaleMode::Prior),
-        ScaleArg::Auto => None,
-    };
-    let report_source = match &args.registration {
-        Some(p) => io::ReportSource::Named(p),
-        None => io::ReportSource::Beside(&args.registered),
-    };
     let scaling = io::retarget_scaling(requested, report_source, src.positions.len())?;
     let params = RetargetParams { scale: scaling.mode, prior_pose: scaling.prior_pose, ..Default::default() };
     let (fields, rreport) = animation::retarget(&src, &fitted, &frames.fields, &params)?;

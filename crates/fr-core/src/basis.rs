@@ -81,6 +81,11 @@ impl ShapeBasis {
 /// (held sparse by [`BasisParams::expression_sparsity`]).
 pub const IDENTITY_MODE_PREFIX: &str = "identity_";
 
+/// Whether a mode named `name` is an identity mode ([`IDENTITY_MODE_PREFIX`]).
+pub fn is_identity_mode(name: &str) -> bool {
+    name.starts_with(IDENTITY_MODE_PREFIX)
+}
+
 /// The coefficient below which the expression sparsity ([`BasisParams::expression_sparsity`])
 /// turns from about λ|c| into a quadratic hold (λ c² / ε): a blendshape weight this small moves a
 /// face by a fraction of a millimetre.
@@ -120,9 +125,9 @@ pub struct BasisParams {
     /// it the blendshapes absorb part of the identity (on the shared cases about half of them
     /// came out negative even on scans with no expression, the identity coefficients at 0.75–0.90
     /// of the truth). Default 0.005: the correspondence median fell on all 9 shared cases
-    /// (e.g. ict_scan_cropped 0.320 → 0.284 and 0.382 → 0.288 % D) and the ICT → Lee landmarks
-    /// from 3.55 to 3.21 % IOD; 0.01 and 0.02 gave 2.98 and 3.29 on Lee but cropped/001 0.324
-    /// and 0.305, 0.03 and 0.1 were worse on most cases. 0: off (a `--src-basis` whose identity
+    /// (e.g. ict_scan_cropped 0.320 → 0.284 and 0.382 → 0.291 % D) and the ICT → Lee landmarks
+    /// from 3.55 to 3.22 % IOD; 0.01 and 0.02 gave about 2.98 and 3.29 on Lee but cropped/001
+    /// 0.324 and 0.305, 0.03 and 0.1 were worse on most cases. 0: off (a `--src-basis` whose identity
     /// modes are not named `identity_*` may want that).
     pub expression_sparsity: f64,
     /// Weight of each given landmark match, in samples. Default 2.
@@ -221,7 +226,7 @@ pub fn fit_basis(
 
     let cen = samples.iter().map(|&v| source.positions[v as usize]).sum::<DVec3>() / n_s.max(1) as f64;
     let mut c = vec![0.0; k];
-    let expression: Vec<bool> = basis.names.iter().map(|n| !n.starts_with(IDENTITY_MODE_PREFIX)).collect();
+    let expression: Vec<bool> = basis.names.iter().map(|n| !is_identity_mode(n)).collect();
     let mut s = init;
     let mut rmse = [f64::NAN; 2];
     let mut stop = BasisStop::MaxIterations;

@@ -43,18 +43,18 @@ pub struct FacePrior {
     pub basis: ShapeBasis,
 }
 
-pub use crate::basis::IDENTITY_MODE_PREFIX;
+pub use crate::basis::{IDENTITY_MODE_PREFIX, is_identity_mode};
 
 /// The expression blendshapes of a prior's basis (or of its transfer onto a source): every mode
 /// but the identity modes, in order.
 pub fn expression_modes(basis: &ShapeBasis) -> ShapeBasis {
-    select_modes(basis, |n| !n.starts_with(IDENTITY_MODE_PREFIX))
+    select_modes(basis, |n| !is_identity_mode(n))
 }
 
 /// The identity modes of a prior's basis (or of its transfer onto a source), in order: the
 /// shape of a neutral face.
 pub fn identity_modes(basis: &ShapeBasis) -> ShapeBasis {
-    select_modes(basis, |n| n.starts_with(IDENTITY_MODE_PREFIX))
+    select_modes(basis, is_identity_mode)
 }
 
 fn select_modes(basis: &ShapeBasis, keep: impl Fn(&str) -> bool) -> ShapeBasis {

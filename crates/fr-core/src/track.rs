@@ -245,10 +245,12 @@ impl TrackParams {
         if !(0.0..=1.0).contains(&self.active_fraction) || !(0.0..=1.0).contains(&self.min_fitted_fraction) || !(0.0..=1.0).contains(&self.texture_rarity) {
             return bad("active_fraction, min_fitted_fraction and texture_rarity must be in [0, 1]".into());
         }
-        let positive = [self.surface_gate, self.max_median_error, self.texture_radius, self.texture_tolerance, self.gain_spacing].iter().all(|&x| x > 0.0)
-            && self.min_active_displacement >= 0.0;
+        let positive = [self.surface_gate, self.max_median_error, self.texture_radius, self.texture_tolerance, self.gain_spacing].iter().all(|&x| x > 0.0);
         if !positive {
-            return bad("surface_gate, max_median_error, texture_radius, texture_tolerance and gain_spacing must be > 0, min_active_displacement ≥ 0".into());
+            return bad("surface_gate, max_median_error, texture_radius, texture_tolerance and gain_spacing must be > 0".into());
+        }
+        if !(self.min_active_displacement >= 0.0) {
+            return bad("min_active_displacement must be ≥ 0".into());
         }
         if self.gain_centres > 200 || self.residual_centres > 200 || self.max_active_modes > 64 {
             return bad("gain_centres and residual_centres must be ≤ 200, max_active_modes ≤ 64".into());

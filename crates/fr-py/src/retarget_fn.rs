@@ -122,9 +122,8 @@ pub fn retarget<'py>(
             (None, None, MeshArg::File(p)) => io::ReportSource::Beside(p),
             _ => io::ReportSource::Nothing,
         };
-        if let io::ReportSource::Beside(p) = source {
-            inputs.extend(io::report_beside(p));
-        }
+        // The registration's report file, whatever the scale (the one auto reads).
+        inputs.extend(source.file(None));
         let scaling = io::retarget_scaling(requested, source, src.positions.len())?;
         let params = RetargetParams { scale: scaling.mode, prior_pose: scaling.prior_pose, ..Default::default() };
         let (fields, report) = animation::retarget(&src, &fitted, &fields, &params)?;

@@ -219,8 +219,8 @@ pub fn read_prior_pose(path: impl AsRef<Path>, source_vertices: usize) -> Result
 }
 
 /// The registration's `report.json` beside a registered mesh, when there is one: what
-/// [`ReportSource::Beside`] reads (an input, so no output may be written over it).
-pub fn report_beside(mesh: &Path) -> Option<std::path::PathBuf> {
+/// [`ReportSource::Beside`] reads.
+fn report_beside(mesh: &Path) -> Option<std::path::PathBuf> {
     mesh.parent().map(|d| d.join(super::output::REPORT)).filter(|p| p.is_file())
 }
 
@@ -235,6 +235,23 @@ pub enum ReportSource<'a> {
     Text(&'a str),
     /// None (e.g. a registered mesh given as an array).
     Nothing,
+}
+
+impl ReportSource<'_> {
+    /// The file [`retarget_scaling`] reads for `requested` (`None`: auto): the named report, or
+    /// the one beside the registered mesh when there is one; none for the Jacobian or no
+    /// scaling, nor for a report in memory. An input: no output may be written over it.
+    pub fn file(&self, requested: Option<crate::animation::ScaleMode>) -> Option<std::path::PathBuf> {
+        use crate::animation::ScaleMode;
+        if matches!(requested, Some(ScaleMode::None | ScaleMode::Jacobian)) {
+            return None;
+        }
+        match *self {
+            ReportSource::Named(p) => Some(p.to_path_buf()),
+            ReportSource::Beside(mesh) => report_beside(mesh),
+            ReportSource::Text(_) | ReportSource::Nothing => None,
+        }
+    }
 }
 
 /// How a retargeting run maps displacements, once `auto` is resolved ([`retarget_scaling`]).

@@ -55,8 +55,8 @@ pub mod session;
 mod tests;
 
 pub use animation::{
-    ReportSource, RetargetScaling, read_marker_csv, read_markers, read_obj_frames, read_prior_pose, read_regions, read_texture_png, report_beside,
-    retarget_scaling, write_marker_csv, write_markers, write_regions,
+    ReportSource, RetargetScaling, read_marker_csv, read_markers, read_obj_frames, read_prior_pose, read_regions, read_texture_png, retarget_scaling,
+    write_marker_csv, write_markers, write_regions,
 };
 // The animation stage's types and checks, where they were before they moved to their stage.
 pub use crate::animation::{Marker, MarkerTrajectories, MorphAnimation, RegionFile, RegionSpec, check_markers, check_region_file};
